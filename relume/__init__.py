@@ -1,0 +1,29 @@
+"""relume: superresolution reflectance fields (Fuchs, Blanz, Lensch, Seidel, EG 2007).
+
+Load a capture, relight it with classic models or with the upsampled field, and measure any
+method against held-out light directions.
+"""
+
+from relume.errors import CaptureError, ModelError
+from relume.field import ReflectanceField
+
+__version__ = "0.1.0"
+
+__all__ = ["CaptureError", "ModelError", "ReflectanceField", "load", "save", "__version__"]
+
+
+def load(path, **options):
+    """Load a capture (RTI folder, photometric-stereo folder, light file or zarr store).
+
+    See :func:`relume.capture.load` for the options.
+    """
+    from relume.capture import load as _load
+
+    return _load(path, **options)
+
+
+def save(field, path, **options):
+    """Write a field as an RTI folder or a zarr store; see :func:`relume.capture.save`."""
+    from relume.capture import save as _save
+
+    return _save(field, path, **options)

@@ -1,0 +1,91 @@
+"""The reflectance field: images of one static view, each lit by one distant light.
+
+This is the data model of METHOD.md ("Data model"): ``n`` images ``R[i]`` of shape
+``(H, W, C)``, linear float32 radiance, each with a unit light direction ``d[i]``
+(x to the image right, y to the image top, z towards the camera; z > 0 is the upper
+hemisphere).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+
+@dataclass
+class ReflectanceField:
+    """A sampled 4D reflectance field (paper section 3).
+
+    Parameters
+    ----------
+    images : ndarray, shape (n, H, W, C), float32
+        Linear radiance, one image per light. All lights are of equal power: per-light
+        intensity factors have already been divided out.
+    directions : ndarray, shape (n, 3), float64
+        Unit vectors from the object towards each light.
+    names : list of str
+        One name per image (the file name relative to the capture folder, or a
+        generated name), in the same order as ``images``.
+    mask : ndarray, shape (H, W), bool, optional
+        Pixels that belong to the object (True) when the capture defines one.
+    metadata : dict
+        Free-form facts about the capture: ``source`` (path), ``encoding`` of the files it
+        was decoded from, ``full_sphere`` (lights on both hemispheres), and so on.
+    """
+
+    images: np.ndarray
+    directions: np.ndarray
+    names: list[str]
+    mask: np.ndarray | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.directions = np.asarray(self.directions, dtype=np.float64).reshape(-1, 3)
+        if self.images.ndim == 3:
+            self.images = self.images[..., None]
+        if self.images.ndim != 4:
+            raise ValueError(f"images must be (n, H, W, C), got shape {self.images.shape}")
+        if len(self.images) != len(self.directions) or len(self.names) != len(self.directions):
+            raise ValueError(
+                f"{len(self.images)} images, {len(self.directions)} directions and "
+                f"{len(self.names)} names: they must agree"
+            )
+        self.names = list(self.names)
+
+    @property
+    def n(self) -> int:
+        """Number of lights (images)."""
+        return len(self.directions)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Image shape ``(H, W, C)``."""
+        return tuple(self.images.shape[1:])  # type: ignore[return-value]
+
+    @property
+    def full_sphere(self) -> bool:
+        """True when the lights cover both hemispheres (a light stage), see METHOD.md."""
+        return bool(self.metadata.get("full_sphere", False))
+
+    def subset(self, indices: Sequence[int] | np.ndarray) -> "ReflectanceField":
+        """The field restricted to the lights ``indices`` (in that order)."""
+        idx = np.asarray(indices, dtype=np.int64)
+        return ReflectanceField(
+            images=np.asarray(self.images[idx]),
+            directions=self.directions[idx].copy(),
+            names=[self.names[i] for i in idx],
+            mask=None if self.mask is None else self.mask.copy(),
+            metadata=dict(self.metadata),
+        )
+
+    def holdout(self, every: int) -> tuple["ReflectanceField", "ReflectanceField"]:
+        """Split into (training, held-out): lights with 0-based index ``i % every == 0``
+        are held out (METHOD.md, "Evaluation protocol")."""
+        if every < 2:
+            raise ValueError(f"holdout needs every >= 2, got {every}")
+        index = np.arange(self.n)
+        test = index[index % every == 0]
+        train = index[index % every != 0]
+        return self.subset(train), self.subset(test)
