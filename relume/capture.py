@@ -1,0 +1,624 @@
+"""Captures in and out: RTI folders with an ``.lp`` file, photometric-stereo folders, zarr stores.
+
+``load(path)`` returns a :class:`~relume.field.ReflectanceField` (METHOD.md, "Data model"):
+linear float32 images, unit light directions, image names, optional mask and metadata.
+``save(field, path)`` writes an RTI folder (``dirs.lp`` plus 16-bit PNG, EXR, TIFF or JPEG images)
+or a zarr v3 store with one chunk per light and image tile, for fields larger than memory.
+
+Every problem with the input raises :class:`~relume.errors.CaptureError` naming the file, the
+line where there is one, and the fix; nothing is written before all input has been validated,
+and every output is written to a temporary sibling and renamed into place.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from relume.errors import CaptureError
+from relume.field import ReflectanceField
+from relume.imageio import (LINEAR_EXTENSIONS, READABLE_EXTENSIONS, WRITE_FORMATS, parse_encoding,
+                            read_image, write_image)
+
+NORM_TOLERANCE = 0.01          # warn when |d| is off 1 by more than this
+DUPLICATE_ANGLE_DEG = 0.01     # two lights closer than this are the same light
+SIDECAR = "relume.json"        # written beside saved RTI folders: encoding and metadata
+PS_DIRECTIONS = "light_directions.txt"
+
+
+@dataclass(frozen=True)
+class LightEntry:
+    """One light of a light file: the image it names, its direction, and where it was said."""
+
+    filename: str
+    direction: np.ndarray
+    line: int
+
+
+# ---------------------------------------------------------------------------------------------
+# Light files
+# ---------------------------------------------------------------------------------------------
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_LP_LINE = re.compile(r"^(?P<name>.*?\S)\s+(?P<x>\S+)\s+(?P<y>\S+)\s+(?P<z>\S+)\s*$")
+
+
+def read_text_lines(path: Path) -> list[str]:
+    """Lines of a text file: UTF-8 with or without BOM, LF or CRLF line ends."""
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise CaptureError(f"cannot read light file ({exc.strerror})", path)
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = raw.decode("latin-1")
+    return text.splitlines()
+
+
+def _parse_float(token: str, path: Path, line: int, what: str) -> float:
+    if re.fullmatch(r"[-+]?\d+,\d+(?:[eE][-+]?\d+)?", token):
+        raise CaptureError(f"{what} {token!r} uses a comma as decimal separator", path, line,
+                           fix="write decimals with a dot (e.g. 0.5, not 0,5)")
+    if not re.fullmatch(_NUMBER, token):
+        raise CaptureError(f"{what} {token!r} is not a number", path, line,
+                           fix="each light line is 'filename x y z' with numeric x, y, z")
+    return float(token)
+
+
+def parse_lp(path: str | Path) -> list[LightEntry]:
+    """Parse an RTI ``.lp`` light file: a count line, then ``filename x y z`` lines.
+
+    Filenames may contain spaces (the last three tokens are the vector) and subfolders
+    (backslashes are read as slashes); tabs, CRLF, blank lines, ``#`` comments and a UTF-8 BOM
+    are accepted. Directions are returned as written (normalised later).
+    """
+    path = Path(path)
+    numbered = [(i + 1, text.strip()) for i, text in enumerate(read_text_lines(path))]
+    numbered = [(i, t) for i, t in numbered if t and not t.startswith("#")]
+    if not numbered:
+        raise CaptureError("light file is empty", path,
+                           fix="first line: the number of lights; then one 'filename x y z' per light")
+    count_line, count_text = numbered[0]
+    if not re.fullmatch(r"\d+", count_text):
+        raise CaptureError(f"first line should be the number of lights, found {count_text!r}",
+                           path, count_line,
+                           fix="insert a line with the light count before the first light line")
+    count = int(count_text)
+    entries = [_parse_lp_line(text, path, line) for line, text in numbered[1:]]
+    if count != len(entries):
+        raise CaptureError(f"the count line says {count} lights but {len(entries)} light lines "
+                           f"follow", path, count_line,
+                           fix=f"set the first line to {len(entries)}, or add the missing lines")
+    return entries
+
+
+def _parse_lp_line(text: str, path: Path, line: int) -> LightEntry:
+    match = _LP_LINE.match(text)
+    if match is None:
+        raise CaptureError(f"expected 'filename x y z', found {text!r}", path, line,
+                           fix="each light line is an image file name followed by three numbers")
+    values = [_parse_float(match[a], path, line, f"{a} component") for a in "xyz"]
+    name = match["name"].strip().strip('"').replace("\\", "/")
+    return LightEntry(name, np.array(values, dtype=np.float64), line)
+
+
+def parse_vector_lines(path: Path, columns: int = 3) -> list[tuple[int, np.ndarray]]:
+    """Numeric rows of a whitespace-separated text file (photometric-stereo light files)."""
+    rows = []
+    for number, text in enumerate(read_text_lines(path), start=1):
+        tokens = text.replace(",", " ").split() if "," in text and "." in text else text.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        if len(tokens) != columns:
+            raise CaptureError(f"expected {columns} numbers, found {len(tokens)}", path, number,
+                               fix=f"write one line of {columns} numbers per light")
+        rows.append((number, np.array([_parse_float(t, path, number, "value") for t in tokens])))
+    return rows
+
+
+def validate_directions(entries: list[LightEntry], path: Path, full_sphere: bool) -> np.ndarray:
+    """Unit directions from the light file, checked as METHOD.md and the issue demand.
+
+    Zero or non-finite vectors and duplicate lights are errors; norms off 1 by more than 1% warn
+    (and are normalised); directions with z <= 0 are errors unless ``full_sphere``.
+    """
+    directions = np.empty((len(entries), 3))
+    off_norm = []
+    for i, entry in enumerate(entries):
+        d = entry.direction
+        norm = float(np.linalg.norm(d))
+        if not np.all(np.isfinite(d)) or norm == 0.0:
+            raise CaptureError(f"light direction {tuple(d)} of {entry.filename!r} is zero or "
+                               f"not finite", path, entry.line,
+                               fix="give a direction vector towards the light")
+        if abs(norm - 1.0) > NORM_TOLERANCE:
+            off_norm.append(entry.line)
+        # an already-unit vector is kept bit-exact, so directions survive a round trip
+        directions[i] = d if abs(norm - 1.0) < 1e-12 else d / norm
+        if directions[i, 2] <= 0 and not full_sphere:
+            raise CaptureError(f"light direction of {entry.filename!r} is at or below the horizon "
+                               f"(z = {d[2]:g})", path, entry.line,
+                               fix="check the sign convention (z towards the camera); for a light "
+                                   "stage with lights on both hemispheres pass --full-sphere")
+    if off_norm:
+        warnings.warn(f"{path}: {len(off_norm)} direction(s) are not unit length (lines "
+                      f"{_line_list(off_norm)}); they were normalised", stacklevel=3)
+    _check_duplicates(directions, entries, path)
+    return directions
+
+
+def _line_list(lines: list[int], most: int = 8) -> str:
+    text = ", ".join(str(n) for n in lines[:most])
+    return text + (", ..." if len(lines) > most else "")
+
+
+def _check_duplicates(directions: np.ndarray, entries: list[LightEntry], path: Path) -> None:
+    from scipy.spatial import cKDTree
+
+    if len(directions) < 2:
+        return
+    chord = 2 * np.sin(np.radians(DUPLICATE_ANGLE_DEG) / 2)
+    pairs = sorted(cKDTree(directions).query_pairs(chord))
+    if pairs:
+        a, b = pairs[0]
+        raise CaptureError(f"lights {entries[a].filename!r} (line {entries[a].line}) and "
+                           f"{entries[b].filename!r} (line {entries[b].line}) have the same "
+                           f"direction", path, entries[b].line,
+                           fix="remove the duplicate light, or correct its direction")
+
+
+# ---------------------------------------------------------------------------------------------
+# Matching names to files
+# ---------------------------------------------------------------------------------------------
+
+def image_files(folder: Path) -> list[Path]:
+    """Image files below ``folder`` (recursively), in natural order."""
+    found = [p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in READABLE_EXTENSIONS
+             and not any(part.startswith(".") for part in p.relative_to(folder).parts)]
+    return sorted(found, key=lambda p: _natural_key(p.relative_to(folder).as_posix()))
+
+
+def _natural_key(text: str) -> list:
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)]
+
+
+def match_images(entries: list[LightEntry], folder: Path, light_file: Path,
+                 folder_order: bool = False) -> list[Path]:
+    """The image file of every light: by exact name, then case-insensitively, then by base name
+    (RTIBuilder writes absolute paths of the machine that built the file); with
+    ``folder_order`` simply the images of the folder in natural order."""
+    files = image_files(folder)
+    if folder_order:
+        if len(files) != len(entries):
+            raise CaptureError(f"--folder-order needs one image per light: {len(entries)} lights "
+                               f"but {len(files)} images in {folder}", light_file,
+                               fix="remove extra images from the folder")
+        return files
+    by_path = {f.relative_to(folder).as_posix(): f for f in files}
+    by_lower = {k.lower(): f for k, f in by_path.items()}
+    by_base: dict[str, list[Path]] = {}
+    for f in files:
+        by_base.setdefault(f.name.lower(), []).append(f)
+    matched, missing = [], []
+    for entry in entries:
+        name = entry.filename
+        hit = by_path.get(name) or by_lower.get(name.lower())
+        if hit is None:
+            candidates = by_base.get(name.rsplit("/", 1)[-1].lower(), [])
+            hit = candidates[0] if len(candidates) == 1 else None
+        if hit is None:
+            missing.append(entry)
+        matched.append(hit)
+    if missing:
+        first = missing[0]
+        hint = ("the folder has the same number of images: if their order matches the light file, "
+                "pass --folder-order" if len(files) == len(entries) else
+                "put the image next to the light file, or correct its name")
+        raise CaptureError(f"image {first.filename!r} not found in {folder}"
+                           + (f" ({len(missing)} images missing in all)" if len(missing) > 1 else ""),
+                           light_file, first.line, fix=hint)
+    return matched  # type: ignore[return-value]
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading the images
+# ---------------------------------------------------------------------------------------------
+
+def parse_crop(text: str | tuple | None) -> tuple[int, int, int, int] | None:
+    """``"X,Y,W,H"`` (or a 4-tuple) to a crop rectangle in pixels."""
+    if text is None:
+        return None
+    values = text.split(",") if isinstance(text, str) else list(text)
+    try:
+        x, y, w, h = (int(v) for v in values)
+    except ValueError:
+        raise CaptureError(f"crop {text!r} is not X,Y,W,H in whole pixels",
+                           fix="e.g. --crop 100,50,400,300") from None
+    if min(x, y) < 0 or min(w, h) <= 0:
+        raise CaptureError(f"crop {text!r} needs X,Y >= 0 and W,H > 0", fix="e.g. --crop 100,50,400,300")
+    return x, y, w, h
+
+
+def _crop_and_scale(image: np.ndarray, path: Path, crop, scale: float | None) -> np.ndarray:
+    import cv2
+
+    if crop is not None:
+        x, y, w, h = crop
+        if x + w > image.shape[1] or y + h > image.shape[0]:
+            raise CaptureError(f"crop {x},{y},{w},{h} reaches outside the {image.shape[1]}x"
+                               f"{image.shape[0]} image", path,
+                               fix="choose a rectangle inside the image")
+        image = image[y:y + h, x:x + w]
+    if scale is not None and scale != 1.0:
+        size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))
+        interpolation = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+        channels = image.shape[2]
+        image = cv2.resize(np.ascontiguousarray(image), size, interpolation=interpolation)
+        image = image.reshape(size[1], size[0], channels)
+    return np.ascontiguousarray(image, dtype=np.float32)
+
+
+def read_images(paths: list[Path], encoding: str | None, crop=None, scale: float | None = None,
+                progress: bool = False) -> tuple[np.ndarray, dict]:
+    """Read and check all images of a capture into one ``(n, H, W, C)`` float32 array.
+
+    Every image must have the size and channel count of the first; NaN/Inf pixels are errors.
+    EXIF orientation is applied to every image alike; the returned facts say how many were turned.
+    """
+    if scale is not None and not (0 < scale <= 16):
+        raise CaptureError(f"scale {scale} must be in (0, 16]", fix="e.g. --scale 0.5")
+    stack = None
+    facts = {"encodings": set(), "bit_depths": set(), "oriented": [], "notes": []}
+    for i, path in enumerate(_progress(paths, progress, "reading images")):
+        image, info = read_image(path, encoding)
+        image = _crop_and_scale(image, path, crop, scale)
+        if stack is None:
+            stack = np.empty((len(paths),) + image.shape, dtype=np.float32)
+            first = path
+        elif image.shape != stack.shape[1:]:
+            raise CaptureError(f"image is {_describe(image.shape)} but {first.name} is "
+                               f"{_describe(stack.shape[1:])}", path,
+                               fix="all images of a capture must have the same size and channels")
+        bad = np.count_nonzero(~np.isfinite(image))
+        if bad:
+            raise CaptureError(f"image has {bad} NaN or Inf pixel values", path,
+                               fix="repair or re-export the image")
+        stack[i] = image
+        facts["encodings"].add(info.encoding)
+        facts["bit_depths"].add(info.bit_depth)
+        if info.orientation != 1:
+            facts["oriented"].append(path.name)
+        facts["notes"].extend(f"{path.name}: {n}" for n in info.notes)
+    if facts["oriented"]:
+        warnings.warn(f"EXIF orientation tags rotated {len(facts['oriented'])} image(s) "
+                      f"(e.g. {facts['oriented'][0]}); all images are shown upright", stacklevel=3)
+    return stack, facts
+
+
+def _describe(shape) -> str:
+    return f"{shape[1]}x{shape[0]} with {shape[2]} channel(s)"
+
+
+def _progress(items: list, enabled: bool, label: str) -> Iterable:
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=label, unit="img", leave=False, disable=None)  # off when not a terminal
+
+
+# ---------------------------------------------------------------------------------------------
+# load
+# ---------------------------------------------------------------------------------------------
+
+def load(path: str | Path, encoding: str | None = None, scale: float | None = None,
+         crop: str | tuple | None = None, full_sphere: bool = False, folder_order: bool = False,
+         flip_y: bool = False, progress: bool = False) -> ReflectanceField:
+    """Load a capture as a :class:`ReflectanceField`.
+
+    Parameters
+    ----------
+    path : an RTI folder (with ``dirs.lp`` or one ``*.lp``), an ``.lp`` file, a photometric-
+        stereo folder (``light_directions.txt``), or a zarr store written by :func:`save`.
+    encoding : ``srgb`` (default for 8/16-bit files), ``linear`` (default for photometric-stereo
+        folders, whose 16-bit images are radiometrically linear) or ``gamma:G``.
+    scale : resize factor applied on load (area averaging in linear light).
+    crop : ``"X,Y,W,H"`` rectangle cut out before scaling.
+    full_sphere : accept lights below the horizon (light stages; see METHOD.md).
+    folder_order : match images to lights by folder order instead of by name.
+    flip_y : negate the y component of photometric-stereo light directions (for rigs whose
+        y axis points down the image).
+    progress : show a progress bar.
+    """
+    path = Path(path)
+    if encoding is not None:
+        parse_encoding(encoding)
+    if not path.exists():
+        raise CaptureError("no such file or folder", path, fix="check the capture path")
+    if _is_zarr_store(path):
+        return load_zarr(path)
+    options = dict(encoding=encoding, scale=scale, crop=parse_crop(crop), full_sphere=full_sphere,
+                   folder_order=folder_order, progress=progress)
+    if path.is_file():
+        if path.suffix.lower() != ".lp":
+            raise CaptureError("not a light file", path,
+                               fix="pass the capture folder, its .lp file, or a zarr store")
+        return load_rti(path, **options)
+    light_file = find_light_file(path)
+    if light_file.name == PS_DIRECTIONS:
+        return load_photometric_stereo(path, flip_y=flip_y, **options)
+    return load_rti(light_file, **options)
+
+
+def find_light_file(folder: Path) -> Path:
+    """The light file of a capture folder: ``dirs.lp``, the only ``*.lp``, or
+    ``light_directions.txt``."""
+    if not any(folder.iterdir()):
+        raise CaptureError("the capture folder is empty", folder,
+                           fix="point to the folder that holds the images and the .lp file")
+    if (folder / "dirs.lp").is_file():
+        return folder / "dirs.lp"
+    lps = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".lp" and p.is_file())
+    if len(lps) == 1:
+        return lps[0]
+    if len(lps) > 1:
+        raise CaptureError(f"several light files: {', '.join(p.name for p in lps)}", folder,
+                           fix="pass the .lp file itself instead of the folder")
+    if (folder / PS_DIRECTIONS).is_file():
+        return folder / PS_DIRECTIONS
+    raise CaptureError("no light file (.lp or light_directions.txt) in the folder", folder,
+                       fix="add the dome's .lp file (first line the count, then 'filename x y z')")
+
+
+def load_rti(light_file: Path, encoding=None, scale=None, crop=None, full_sphere=False,
+             folder_order=False, progress=False) -> ReflectanceField:
+    """Load an RTI capture described by an ``.lp`` light file."""
+    folder = light_file.parent
+    entries = parse_lp(light_file)
+    directions = validate_directions(entries, light_file, full_sphere)
+    files = match_images(entries, folder, light_file, folder_order)
+    sidecar = _read_sidecar(folder)
+    if encoding is None and sidecar.get("encoding") and all(
+            f.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff") for f in files):
+        encoding = sidecar["encoding"]
+    images, facts = read_images(files, encoding, crop, scale, progress)
+    names = [f.relative_to(folder).as_posix() for f in files]
+    mask = _read_mask(folder / "mask.png", images.shape[1:3], crop, scale)
+    metadata = dict(sidecar.get("metadata", {}))
+    metadata.update(_metadata(light_file, facts, full_sphere, "rti"))
+    return ReflectanceField(images, directions, names, mask, metadata)
+
+
+def load_photometric_stereo(folder: Path, encoding=None, scale=None, crop=None, full_sphere=False,
+                            folder_order=False, progress=False, flip_y=False) -> ReflectanceField:
+    """Load a DiLiGenT-style folder: ``light_directions.txt``, optional ``light_intensities.txt``
+    (per-light RGB scale, divided out), ``filenames.txt`` and ``mask.png``. Images default to
+    linear encoding: photometric-stereo 16-bit images are radiometrically linear."""
+    light_file = folder / PS_DIRECTIONS
+    rows = parse_vector_lines(light_file)
+    if flip_y:
+        rows = [(n, v * np.array([1.0, -1.0, 1.0])) for n, v in rows]
+    names_file = folder / "filenames.txt"
+    if names_file.is_file():
+        names = [t.strip() for t in read_text_lines(names_file) if t.strip()]
+        if len(names) != len(rows):
+            raise CaptureError(f"{len(names)} file names but {len(rows)} light directions in "
+                               f"{light_file.name}", names_file,
+                               fix="give one file name per light direction, in the same order")
+        entries = [LightEntry(name, v, n) for name, (n, v) in zip(names, rows)]
+    else:
+        files = [f for f in image_files(folder) if f.name.lower() != "mask.png"]
+        if len(files) != len(rows):
+            raise CaptureError(f"{len(rows)} light directions but {len(files)} images and no "
+                               f"filenames.txt", light_file,
+                               fix="add filenames.txt with one image name per line")
+        entries = [LightEntry(f.relative_to(folder).as_posix(), v, n)
+                   for f, (n, v) in zip(files, rows)]
+    directions = validate_directions(entries, light_file, full_sphere)
+    files = match_images(entries, folder, light_file, folder_order)
+    images, facts = read_images(files, encoding or "linear", crop, scale, progress)
+    intensities = folder / "light_intensities.txt"
+    if intensities.is_file():
+        images = _divide_intensities(images, intensities)
+    names = [f.relative_to(folder).as_posix() for f in files]
+    mask = _read_mask(folder / "mask.png", images.shape[1:3], crop, scale)
+    metadata = _metadata(light_file, facts, full_sphere, "photometric-stereo")
+    return ReflectanceField(images, directions, names, mask, metadata)
+
+
+def _divide_intensities(images: np.ndarray, path: Path) -> np.ndarray:
+    rows = parse_vector_lines(path)
+    if len(rows) != len(images):
+        raise CaptureError(f"{len(rows)} intensity lines for {len(images)} lights", path,
+                           fix="give one 'r g b' line per light")
+    scale = np.stack([v for _, v in rows]).astype(np.float32)
+    for (line, v) in rows:
+        if np.any(v <= 0) or not np.all(np.isfinite(v)):
+            raise CaptureError(f"light intensity {tuple(v)} must be positive", path, line,
+                               fix="write positive per-channel intensities")
+    if images.shape[3] == 1:
+        scale = scale.mean(axis=1, keepdims=True)
+    images /= scale[:, None, None, :]
+    return images
+
+
+def _read_mask(path: Path, shape, crop, scale) -> np.ndarray | None:
+    if not path.is_file():
+        return None
+    mask, _ = read_image(path, encoding="linear")
+    mask = _crop_and_scale(mask[..., :1], path, crop, scale)[..., 0]
+    if mask.shape != tuple(shape):
+        raise CaptureError(f"mask is {mask.shape[1]}x{mask.shape[0]} but the images are "
+                           f"{shape[1]}x{shape[0]}", path, fix="make the mask the size of the images")
+    return mask > 0.5
+
+
+def _metadata(light_file: Path, facts: dict, full_sphere: bool, kind: str) -> dict:
+    encodings = sorted(facts["encodings"])
+    return {
+        "source": str(light_file),
+        "kind": kind,
+        "encoding": encodings[0] if len(encodings) == 1 else ",".join(encodings),
+        "bit_depth": ",".join(sorted(facts["bit_depths"])),
+        "full_sphere": bool(full_sphere),
+        "notes": facts["notes"][:20],
+    }
+
+
+def _read_sidecar(folder: Path) -> dict:
+    path = folder / SIDECAR
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        warnings.warn(f"{path}: unreadable, ignored", stacklevel=3)
+        return {}
+
+
+# ---------------------------------------------------------------------------------------------
+# zarr stores
+# ---------------------------------------------------------------------------------------------
+
+ZARR_TAG = "relume-reflectance-field"
+
+
+def _is_zarr_store(path: Path) -> bool:
+    return path.is_dir() and (path / "zarr.json").is_file()
+
+
+def load_zarr(path: Path, lazy: bool = False) -> ReflectanceField:
+    """Load a zarr v3 store written by :func:`save_zarr`; ``lazy`` keeps the images on disk."""
+    import zarr
+
+    root = zarr.open_group(str(path), mode="r")
+    attrs = dict(root.attrs)
+    if attrs.get("format") != ZARR_TAG:
+        raise CaptureError("zarr store was not written by relume (no reflectance-field tag)", path,
+                           fix="convert the capture with 'relume convert'")
+    images = root["images"] if lazy else np.asarray(root["images"][...], dtype=np.float32)
+    mask = np.asarray(root["mask"][...], dtype=bool) if "mask" in root else None
+    metadata = dict(attrs.get("metadata", {}))
+    metadata["source"] = str(path)
+    return ReflectanceField(images, np.asarray(attrs["directions"], dtype=np.float64),
+                            list(attrs["names"]), mask, metadata)
+
+
+def save_zarr(field: ReflectanceField, path: Path, tile: int = 256) -> None:
+    """Write a zarr v3 store: ``images`` (n, H, W, C) float32, one chunk per light and
+    ``tile`` x ``tile`` image tile; directions, names and metadata as attributes."""
+    import zarr
+
+    n, h, w, c = (field.n,) + field.shape
+    with atomic_directory(path) as tmp:
+        root = zarr.open_group(str(tmp), mode="w")
+        root.attrs.update({"format": ZARR_TAG, "version": 1,
+                           "directions": field.directions.tolist(), "names": field.names,
+                           "metadata": _json_safe(field.metadata)})
+        images = root.create_array("images", shape=(n, h, w, c), dtype="float32",
+                                   chunks=(1, min(tile, h), min(tile, w), c))
+        for i in range(n):
+            images[i] = np.asarray(field.images[i], dtype=np.float32)
+        if field.mask is not None:
+            root.create_array("mask", data=np.asarray(field.mask, dtype=bool))
+
+
+def _json_safe(value):
+    return json.loads(json.dumps(value, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
+# ---------------------------------------------------------------------------------------------
+# save
+# ---------------------------------------------------------------------------------------------
+
+def save(field: ReflectanceField, path: str | Path, format: str = "exr", encoding: str = "srgb",
+         overwrite: bool = False, progress: bool = False) -> Path:
+    """Write ``field`` as an RTI folder (``format`` exr, png16, tiff or jpg, plus ``dirs.lp``)
+    or as a zarr store (``format="zarr"``). The folder appears complete or not at all.
+
+    ``encoding`` applies to png16 and jpg (EXR and TIFF are linear float). Directions are written
+    with 17 significant digits so they survive the round trip exactly.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise CaptureError("output already exists", path, fix="choose a new path or pass --overwrite")
+    if format == "zarr":
+        save_zarr(field, path)
+        return path
+    if format not in WRITE_FORMATS:
+        raise CaptureError(f"unknown format {format!r}", fix="use exr, png16, tiff, jpg or zarr")
+    parse_encoding(encoding)
+    suffix = WRITE_FORMATS[format]
+    names = output_names(field.names, suffix)
+    with atomic_directory(path) as tmp:
+        for i in _progress(list(range(field.n)), progress, "writing images"):
+            write_image(tmp / names[i], np.asarray(field.images[i]), encoding=encoding)
+        write_lp(tmp / "dirs.lp", names, field.directions)
+        if field.mask is not None:
+            write_image(tmp / "mask.png", field.mask.astype(np.float32), encoding="linear")
+        sidecar = {"encoding": "linear" if suffix in LINEAR_EXTENSIONS + (".tif",) else encoding,
+                   "metadata": _json_safe({k: v for k, v in field.metadata.items()
+                                           if k not in ("source", "encoding", "notes")})}
+        (tmp / SIDECAR).write_text(json.dumps(sidecar, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def output_names(names: list[str], suffix: str) -> list[str]:
+    """File names for writing: each name with its extension replaced by ``suffix``."""
+    out = [str(Path(name).with_suffix(suffix).as_posix()) for name in names]
+    if len(set(out)) != len(out):
+        out = [f"image{i + 1:04d}{suffix}" for i in range(len(names))]
+    return out
+
+
+def write_lp(path: Path, names: list[str], directions: np.ndarray) -> None:
+    """Write an ``.lp`` light file (count line, then ``filename x y z``)."""
+    lines = [str(len(names))]
+    lines += [f"{name} {x!r} {y!r} {z!r}" for name, (x, y, z) in
+              zip(names, np.asarray(directions, dtype=np.float64).tolist())]
+    path.write_text("\n".join(lines) + "\n")
+
+
+class atomic_directory:
+    """Context manager: yields a temporary folder beside ``path``; on success it replaces
+    ``path`` (an existing one is swapped out, then removed), on failure it is deleted."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def __enter__(self) -> Path:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            return
+        os.chmod(self.tmp, 0o755)
+        if self.path.exists():
+            backup = self.path.with_name(f".{self.path.name}.replaced")
+            shutil.rmtree(backup, ignore_errors=True)
+            os.replace(self.path, backup)
+            os.replace(self.tmp, self.path)
+            shutil.rmtree(backup, ignore_errors=True)
+        else:
+            os.replace(self.tmp, self.path)
+
+
+def convert(source: str | Path, destination: str | Path, format: str = "exr",
+            encoding: str = "srgb", overwrite: bool = False,
+            loader: Callable[..., ReflectanceField] = load, **load_options) -> Path:
+    """Load ``source`` and save it as ``destination`` in ``format`` (``relume convert``)."""
+    field = loader(source, **load_options)
+    return save(field, destination, format=format, encoding=encoding, overwrite=overwrite)

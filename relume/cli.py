@@ -1,0 +1,277 @@
+"""The ``relume`` command line: a thin layer over the Python API.
+
+Every command validates its input completely before writing anything; a bad capture prints one
+message naming the file, the line and the fix, and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import click
+import numpy as np
+
+from relume.errors import CaptureError, ModelError
+
+EXIT_BAD_INPUT = 2
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    click.echo(f"warning: {message}", err=True)
+
+
+def handle_errors(command):
+    """Turn the errors a user can fix into a clear message and a non-zero exit."""
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        warnings.showwarning = _show_warning
+        try:
+            return command(*args, **kwargs)
+        except (CaptureError, ModelError, ValueError) as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(EXIT_BAD_INPUT)
+    return wrapper
+
+
+def load_options(command):
+    """The options every command that reads a capture shares."""
+    options = [
+        click.option("--encoding", default=None,
+                     help="Encoding of 8/16-bit images: srgb (default), linear or gamma:G."),
+        click.option("--scale", type=float, default=None, help="Resize factor applied on load."),
+        click.option("--crop", default=None, metavar="X,Y,W,H", help="Crop rectangle applied on load."),
+        click.option("--full-sphere", is_flag=True,
+                     help="Accept lights below the horizon (light stages)."),
+        click.option("--folder-order", is_flag=True,
+                     help="Match images to lights by folder order instead of by name."),
+        click.option("--flip-y", is_flag=True,
+                     help="Negate y of photometric-stereo light directions."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+def _load(path, encoding, scale, crop, full_sphere, folder_order, flip_y, progress=True):
+    from relume.capture import load
+
+    return load(path, encoding=encoding, scale=scale, crop=crop, full_sphere=full_sphere,
+                folder_order=folder_order, flip_y=flip_y, progress=progress)
+
+
+def parse_vector(text: str, what: str = "--light") -> np.ndarray:
+    """``"X,Y,Z"`` to a unit vector (ValueError with the fix otherwise)."""
+    try:
+        vector = np.array([float(v) for v in text.split(",")], dtype=np.float64)
+    except ValueError:
+        vector = np.zeros(0)
+    if vector.shape != (3,) or not np.all(np.isfinite(vector)) or np.linalg.norm(vector) == 0:
+        raise ValueError(f"{what} {text!r} is not a direction X,Y,Z (e.g. {what} 0.3,0.2,0.93)")
+    return vector / np.linalg.norm(vector)
+
+
+@click.group()
+@click.version_option(package_name="relume")
+def main():
+    """relume: superresolution reflectance fields - relight RTI captures at unseen light
+    directions."""
+
+
+@main.command()
+@click.argument("capture", type=click.Path())
+@load_options
+@click.option("--plot", type=click.Path(), default=None, help="Write a polar plot of the directions (PNG).")
+@handle_errors
+def info(capture, plot, **load_kw):
+    """Print what a capture holds: count, size, encoding, and a plot of its light directions."""
+    from relume.sphere import plot_directions
+
+    field = _load(capture, **load_kw)
+    click.echo(describe_field(field))
+    click.echo(ascii_direction_plot(field.directions))
+    if plot:
+        plot_directions(field.directions, path=plot, title=Path(capture).name)
+        click.echo(f"direction plot written to {plot}")
+
+
+def describe_field(field) -> str:
+    """A few lines that summarise a field for ``relume info``."""
+    from relume.sphere import nearest_directions
+
+    h, w, c = field.shape
+    elevation = np.degrees(np.arcsin(np.clip(field.directions[:, 2], -1, 1)))
+    spacing = "-"
+    if field.n > 1:
+        dist, _ = nearest_directions(field.directions, field.directions, 2)
+        spacing = f"{np.degrees(np.median(dist[:, 1])):.1f} deg (median nearest neighbour)"
+    lines = [
+        f"source      {field.metadata.get('source', '-')}",
+        f"lights      {field.n}",
+        f"size        {w} x {h}, {c} channel(s), {field.metadata.get('bit_depth', '?')}-bit files",
+        f"encoding    {field.metadata.get('encoding', '?')} (decoded to linear float32)",
+        f"elevation   {elevation.min():.1f} .. {elevation.max():.1f} deg",
+        f"spacing     {spacing}",
+        f"hemisphere  {'full sphere' if field.full_sphere else 'upper (dome)'}",
+        f"mask        {'yes' if field.mask is not None else 'no'}",
+        f"radiance    min {field.images.min():.4g}, max {field.images.max():.4g}",
+    ]
+    notes = field.metadata.get("notes") or []
+    lines += [f"note        {n}" for n in notes[:5]]
+    return "\n".join(lines)
+
+
+def ascii_direction_plot(directions: np.ndarray, radius: int = 10) -> str:
+    """The light directions seen from above (x right, y up), orthographic, as text:
+    ``o`` a light, ``.`` the horizon circle, ``+`` the zenith."""
+    size = 2 * radius + 1
+    grid = [[" "] * (2 * size) for _ in range(size)]
+    for angle in np.linspace(0, 2 * np.pi, 120, endpoint=False):
+        col, row = _grid_cell(np.cos(angle), np.sin(angle), radius)
+        grid[row][col] = "."
+    col, row = _grid_cell(0.0, 0.0, radius)
+    grid[row][col] = "+"
+    for x, y, z in directions:
+        col, row = _grid_cell(x, y, radius)
+        grid[row][col] = "o" if z > 0 else "x"
+    return "\n".join("".join(r).rstrip() for r in grid)
+
+
+def _grid_cell(x: float, y: float, radius: int) -> tuple[int, int]:
+    col = int(round((x + 1) * radius * 2))
+    row = int(round((1 - y) * radius))
+    return min(max(col, 0), 4 * radius + 1), min(max(row, 0), 2 * radius)
+
+
+@main.command()
+@click.argument("source", type=click.Path())
+@click.argument("destination", type=click.Path())
+@load_options
+@click.option("--format", "fmt", type=click.Choice(["exr", "png16", "tiff", "jpg", "zarr"]),
+              default="exr", show_default=True, help="Output format.")
+@click.option("--out-encoding", default="srgb", show_default=True,
+              help="Encoding of png16/jpg output.")
+@click.option("--overwrite", is_flag=True, help="Replace DESTINATION if it exists.")
+@handle_errors
+def convert(source, destination, fmt, out_encoding, overwrite, **load_kw):
+    """Convert a capture between RTI folders (EXR, 16-bit PNG, TIFF, JPEG) and zarr stores."""
+    from relume.capture import save
+
+    if Path(destination).exists() and not overwrite:
+        raise CaptureError("output already exists", destination,
+                           fix="choose a new path or pass --overwrite")
+    field = _load(source, **load_kw)
+    save(field, destination, format=fmt, encoding=out_encoding, overwrite=overwrite, progress=True)
+    click.echo(f"wrote {field.n} images to {destination} ({fmt})")
+
+
+@main.command()
+@click.argument("capture", type=click.Path())
+@load_options
+@click.option("--light", default="0,0,1", show_default=True, metavar="X,Y,Z",
+              help="Light direction (or the centre of the area light).")
+@click.option("--area-radius", type=float, default=None, metavar="DEG",
+              help="Disc area light of this angular radius around --light.")
+@click.option("--envmap", type=click.Path(), default=None, help="Lat-long HDR environment map.")
+@click.option("--rotate", type=float, default=0.0, metavar="DEG",
+              help="Turn the environment map counter-clockwise about +z.")
+@click.option("--method", default="linear", show_default=True,
+              help="Relighting model: nearest, linear, ptm, hsh2, hsh3, rbf.")
+@click.option("--exposure", type=float, default=0.0, metavar="EV", help="Exposure in stops.")
+@click.option("-o", "--output", required=True, type=click.Path(), help="OUT.png, OUT.exr or OUT.jpg")
+@handle_errors
+def relight(capture, light, area_radius, envmap, rotate, method, exposure, output, **load_kw):
+    """Render CAPTURE under a point light, a disc area light or an environment map."""
+    from relume import relight as relighting
+    from relume.imageio import read_envmap, write_image
+
+    suffix = Path(output).suffix.lower()
+    if suffix not in (".png", ".exr", ".jpg", ".jpeg", ".tif", ".tiff"):
+        raise ValueError(f"output {output!r} must end in .png, .exr, .jpg or .tif")
+    if area_radius is not None and envmap is not None:
+        raise ValueError("choose either --area-radius or --envmap, not both")
+    if area_radius is not None and not 0 < area_radius <= 90:
+        raise ValueError(f"--area-radius {area_radius} must be in (0, 90] degrees")
+    direction = parse_vector(light)
+    environment = read_envmap(envmap) if envmap else None
+    field = _load(capture, **load_kw)
+    model = relighting.fit(field, method)
+    if environment is not None:
+        image = relighting.render_envmap(model, environment, rotate_deg=rotate)
+    elif area_radius is not None:
+        image = relighting.render_disc(model, direction, area_radius)
+    else:
+        image = relighting.render_point(model, direction)
+    image = image * np.float32(2.0 ** exposure)
+    write_image(output, image)
+    _write_sidecar(output, {"command": "relight", "capture": str(capture), "method": method,
+                            "light": direction.tolist(), "area_radius_deg": area_radius,
+                            "envmap": envmap, "rotate_deg": rotate, "exposure_ev": exposure,
+                            "load": {k: v for k, v in load_kw.items()}})
+    click.echo(f"wrote {output}")
+
+
+def _write_sidecar(output: str | Path, settings: dict) -> None:
+    """The settings that produced ``output``, as JSON next to it (``OUT.json``)."""
+    from relume.config import Config
+    from relume.imageio import atomic_path
+
+    path = Path(output).with_suffix(".json")
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps({**settings, "config": Config().to_dict()}, indent=2,
+                                  sort_keys=True) + "\n")
+
+
+@main.command()
+@click.argument("capture", type=click.Path())
+@load_options
+@click.option("--test", "test_capture", type=click.Path(), default=None,
+              help="Capture of held-out lights to predict.")
+@click.option("--holdout", type=int, default=None, metavar="K",
+              help="Hold out the lights of CAPTURE with index i %% K == 0 instead of --test.")
+@click.option("--methods", default="nearest,linear,ptm,hsh2,hsh3,rbf", show_default=True)
+@click.option("--path", "is_path", is_flag=True,
+              help="The test directions are a light path in order: report temporal error.")
+@click.option("--json", "json_path", type=click.Path(), default=None, help="Write the results as JSON.")
+@click.option("--figures", type=click.Path(), default=None, help="Write an error-map figure here.")
+@handle_errors
+def evaluate(capture, test_capture, holdout, methods, is_path, json_path, figures, **load_kw):
+    """Fit methods on CAPTURE and measure them on held-out light directions."""
+    from relume import evaluate as bench
+
+    names = bench.parse_methods(methods)
+    if (test_capture is None) == (holdout is None):
+        raise ValueError("give exactly one of --test TESTCAPTURE or --holdout K")
+    field = _load(capture, **load_kw)
+    if holdout is not None:
+        train, test = field.holdout(holdout)
+    else:
+        train, test = field, _load(test_capture, **load_kw)
+    report = bench.evaluate(train, test, names, path=is_path, figures=figures, progress=True)
+    click.echo(f"{train.n} training lights, {test.n} test lights")
+    click.echo(bench.format_table(report))
+    if json_path:
+        bench.write_json(report, json_path)
+        click.echo(f"results written to {json_path}")
+
+
+@main.command()
+@click.option("-o", "--output", default="out/demo", show_default=True, type=click.Path())
+@click.option("--lights", default=120, show_default=True, help="Sparse training lights.")
+@click.option("--test-lights", default=30, show_default=True, help="Held-out lights.")
+@click.option("--size", default="256x192", show_default=True, help="Image size WxH.")
+@handle_errors
+def demo(output, lights, test_lights, size):
+    """Render the built-in synthetic scene, run the bench, write a figure and the table."""
+    from relume.demo import run_demo
+
+    width, height = (int(v) for v in size.lower().split("x"))
+    run_demo(Path(output), lights=lights, test_lights=test_lights, width=width, height=height,
+             echo=click.echo)
+
+
+if __name__ == "__main__":
+    main()

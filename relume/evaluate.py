@@ -1,0 +1,237 @@
+"""The evaluation bench: fit on a training capture, predict held-out light directions, measure.
+
+Protocol (METHOD.md, "Evaluation protocol"): every method is fitted on the same training field
+and renders every direction of the test field; per image and on average we report PSNR and SSIM
+on 8-bit sRGB, PSNR on linear values (one peak for the whole test set: the 99.9th percentile of
+the ground truth) and LDR-FLIP. Two region PSNRs are pooled over all test images, with masks that
+depend only on the data, never on the method:
+
+- ``psnr_highlights``: pixels where ``lum(G) > f_highlight * P_train`` (``P_train`` the
+  reference image of the training field, section 4 of the paper), dilated by a 5x5 box;
+- ``psnr_shadow_edges``: pixels where the measured corners of the test direction's triangle (on
+  the training triangulation) disagree, ``max / min`` of their luminance above ``1 / f_lit``,
+  dilated by 3 px.
+
+An empty region is reported as ``null``. With ``path=True`` the test directions are a light path
+in order and ``temporal_error`` is reported too.
+
+Methods are looked up in ``PREDICTORS``: a name -> function ``(train, test_directions) ->
+images``; later stages of the pipeline register theirs there.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from relume.color import luminance
+from relume.field import ReflectanceField
+from relume import metrics
+
+CLASSIC_METHODS = ("nearest", "linear", "ptm", "hsh2", "hsh3", "rbf")
+F_HIGHLIGHT = 3.0      # METHOD.md's pick inside the paper's "2 or 4"
+F_LIT = 0.75           # METHOD.md's pick inside the paper's 0.66-0.9
+LUMINANCE_EPSILON = 1e-4   # keeps max/min finite on black pixels
+
+Predictor = Callable[[ReflectanceField, np.ndarray], np.ndarray]
+
+
+def predict_classic(method: str) -> Predictor:
+    """A predictor for one of the classic relighting models of :mod:`relume.relight`."""
+    def predict(train: ReflectanceField, directions: np.ndarray) -> np.ndarray:
+        from relume.relight import fit
+
+        model = fit(train, method)
+        return np.stack([model.render(d) for d in directions])
+    predict.__name__ = f"predict_{method}"
+    return predict
+
+
+PREDICTORS: dict[str, Predictor] = {name: predict_classic(name) for name in CLASSIC_METHODS}
+
+
+def parse_methods(text: str | list[str]) -> list[str]:
+    """``"nearest,linear"`` to a list of known method names (ValueError names unknown ones)."""
+    names = [m.strip() for m in text.split(",")] if isinstance(text, str) else list(text)
+    names = [m for m in names if m]
+    unknown = [m for m in names if m not in PREDICTORS]
+    if unknown or not names:
+        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; known: "
+                         f"{', '.join(PREDICTORS)}")
+    return names
+
+
+def highlight_regions(truth: np.ndarray, train: ReflectanceField, f_highlight: float = F_HIGHLIGHT,
+                      dilation: int = 5) -> np.ndarray:
+    """Highlight pixels of every test image: ``lum(G) > f_highlight * P_train``, dilated."""
+    import cv2
+    from relume.segmentation import reference_image
+
+    reference = reference_image(train.images)
+    kernel = np.ones((dilation, dilation), np.uint8)
+    masks = luminance(truth) > f_highlight * np.maximum(reference, LUMINANCE_EPSILON)
+    return np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in masks])
+
+
+def shadow_edge_regions(train: ReflectanceField, directions: np.ndarray, f_lit: float = F_LIT,
+                        dilation_px: int = 3) -> np.ndarray:
+    """Shadow-edge pixels of every test direction: where the measured corners of its triangle
+    disagree (``max / min`` luminance above ``1 / f_lit``), dilated by ``dilation_px``."""
+    import cv2
+    from relume.sphere import barycentric_weights, triangulate
+
+    tri = triangulate(train.directions, full_sphere=train.full_sphere)
+    corners, weights = barycentric_weights(tri, directions)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation_px + 1,) * 2)
+    masks = []
+    for idx, w in zip(corners, weights):
+        used = idx[w > 1e-6]
+        if len(used) < 2:
+            masks.append(np.zeros(train.shape[:2], bool))
+            continue
+        lum = luminance(train.images[used]) + LUMINANCE_EPSILON
+        disagree = lum.max(axis=0) / lum.min(axis=0) > 1.0 / f_lit
+        masks.append(cv2.dilate(disagree.astype(np.uint8), kernel) > 0)
+    return np.stack(masks)
+
+
+def score_method(predicted: np.ndarray, test: ReflectanceField, peak: float,
+                 highlights: np.ndarray, shadow_edges: np.ndarray, path: bool) -> dict:
+    """All metrics of one method's predictions against the test field."""
+    per_image = []
+    pooled_highlights, pooled_edges = metrics.PooledError(), metrics.PooledError()
+    for name, p, g, hl, se in zip(test.names, predicted, test.images, highlights, shadow_edges):
+        per_image.append({
+            "name": name,
+            "psnr": metrics.psnr_srgb8(p, g),
+            "ssim": metrics.ssim_srgb8(p, g),
+            "psnr_linear": metrics.psnr_linear(p, g, peak),
+            "flip": metrics.flip_ldr(p, g),
+        })
+        pooled_highlights.add(p, g, hl)
+        pooled_edges.add(p, g, se)
+    result = {key: float(np.mean([r[key] for r in per_image]))
+              for key in ("psnr", "ssim", "psnr_linear", "flip")}
+    result["psnr_highlights"] = pooled_highlights.psnr()
+    result["psnr_shadow_edges"] = pooled_edges.psnr()
+    if path:
+        result["temporal_error"] = metrics.temporal_error(predicted, test.images, peak)
+    result["per_image"] = per_image
+    return result
+
+
+def evaluate(train: ReflectanceField, test: ReflectanceField, methods: list[str] | str = CLASSIC_METHODS,
+             path: bool = False, figures: str | Path | None = None,
+             progress: bool = False) -> dict:
+    """Fit every method on ``train``, render the directions of ``test``, and score them.
+
+    Returns the bench's JSON-ready dictionary ``{"methods": {name: {...}}, "test": {...}}``; with
+    ``figures`` an error-map figure is written into that folder.
+    """
+    methods = parse_methods(methods)
+    if train.shape != test.shape:
+        raise ValueError(f"training images are {train.shape} but test images are {test.shape}")
+    peak = metrics.linear_peak(test.images)
+    highlights = highlight_regions(test.images, train)
+    shadow_edges = shadow_edge_regions(train, test.directions)
+    results, predictions = {}, {}
+    for name in _iterate(methods, progress):
+        start = time.perf_counter()
+        predicted = PREDICTORS[name](train, test.directions)
+        seconds = time.perf_counter() - start
+        results[name] = score_method(predicted, test, peak, highlights, shadow_edges, path)
+        results[name]["seconds"] = seconds
+        predictions[name] = predicted
+    report = {
+        "methods": results,
+        "test": {"count": test.n, "train_count": train.n, "linear_peak": peak,
+                 "highlight_pixels": int(highlights.sum()), "shadow_edge_pixels": int(shadow_edges.sum()),
+                 "names": test.names},
+    }
+    if figures is not None:
+        write_error_figure(Path(figures) / "error_maps.png", test, predictions, results)
+    return report
+
+
+def _iterate(methods: list[str], progress: bool):
+    if not progress:
+        return methods
+    from tqdm import tqdm
+
+    return tqdm(methods, desc="methods", unit="method", leave=False, disable=None)
+
+
+TABLE_COLUMNS = (("psnr", "PSNR", "{:6.2f}"), ("ssim", "SSIM", "{:6.4f}"),
+                 ("psnr_linear", "PSNR-lin", "{:8.2f}"), ("flip", "FLIP", "{:6.4f}"),
+                 ("psnr_highlights", "PSNR-hl", "{:7.2f}"), ("psnr_shadow_edges", "PSNR-se", "{:7.2f}"),
+                 ("temporal_error", "temporal", "{:8.5f}"), ("seconds", "time s", "{:6.2f}"))
+
+
+def format_table(report: dict) -> str:
+    """The bench's results as a fixed-width text table, one row per method."""
+    results = report["methods"]
+    columns = [c for c in TABLE_COLUMNS if any(c[0] in r for r in results.values())]
+    header = f"{'method':<18}" + " ".join(f"{title:>{max(len(title), 6)}}" for _, title, _ in columns)
+    lines = [header, "-" * len(header)]
+    for name, result in results.items():
+        cells = []
+        for key, title, fmt in columns:
+            value = result.get(key)
+            text = "-" if value is None else fmt.format(value)
+            cells.append(f"{text:>{max(len(title), 6)}}")
+        lines.append(f"{name:<18}" + " ".join(cells))
+    return "\n".join(lines)
+
+
+def write_json(report: dict, path: str | Path) -> None:
+    """Write the report as JSON, atomically."""
+    from relume.imageio import atomic_path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
+
+
+def write_error_figure(path: Path, test: ReflectanceField, predictions: dict, results: dict,
+                       rows: int = 3) -> None:
+    """A grid: for a few test images (best-to-worst spread), the ground truth and each method's
+    prediction above its absolute error (8-bit sRGB, luminance, magnified 4x)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from relume.color import to_srgb8
+    from relume.imageio import atomic_path
+
+    order = np.argsort([r["psnr"] for r in next(iter(results.values()))["per_image"]])
+    picks = sorted(set(order[np.linspace(0, len(order) - 1, min(rows, len(order))).astype(int)]))
+    names = list(predictions)
+    fig, axes = plt.subplots(2 * len(picks), len(names) + 1, squeeze=False,
+                             figsize=(2.2 * (len(names) + 1), 2.2 * 2 * len(picks)))
+    for r, i in enumerate(picks):
+        truth8 = to_srgb8(test.images[i])
+        _show(axes[2 * r, 0], truth8, f"truth {test.names[i]}")
+        axes[2 * r + 1, 0].axis("off")
+        for c, name in enumerate(names, start=1):
+            pred8 = to_srgb8(predictions[name][i])
+            error = np.abs(pred8.astype(np.float32) - truth8.astype(np.float32)).mean(axis=-1)
+            psnr = results[name]["per_image"][i]["psnr"]
+            _show(axes[2 * r, c], pred8, f"{name} {psnr:.1f} dB")
+            axes[2 * r + 1, c].imshow(np.clip(error * 4, 0, 255), cmap="inferno", vmin=0, vmax=255)
+            axes[2 * r + 1, c].set_title("|error| x4", fontsize=7)
+            axes[2 * r + 1, c].axis("off")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+
+
+def _show(ax, image8: np.ndarray, title: str) -> None:
+    ax.imshow(image8[..., 0] if image8.shape[-1] == 1 else image8, cmap="gray" if image8.shape[-1] == 1 else None)
+    ax.set_title(title, fontsize=7)
+    ax.axis("off")

@@ -1,0 +1,348 @@
+"""Image files in and out: decoding to linear float32, encoding on save.
+
+Internally every pixel is linear float32 (METHOD.md, "Data model"). 8- and 16-bit files are
+sRGB-encoded unless told otherwise (``encoding="linear"`` or ``"gamma:2.2"``); OpenEXR,
+Radiance HDR and floating-point TIFF are linear.
+
+Readers: OpenCV for JPEG, PNG (8 and 16 bit: PIL would reduce 16-bit PNG to 8 bit) and Radiance
+``.hdr``; tifffile for TIFF (8/16-bit and float); the ``OpenEXR`` package for EXR (every standard
+compression, DWAB included). Pillow only reads the EXIF orientation tag and the embedded colour
+profile, so that orientation is applied the same way for every image and non-sRGB profiles are
+reported instead of being silently misread.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from relume.color import linear_to_srgb, srgb_to_linear
+from relume.errors import CaptureError
+
+READABLE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr", ".hdr")
+LINEAR_EXTENSIONS = (".exr", ".hdr")
+ENCODING_HELP = "use --encoding srgb|linear|gamma:G (e.g. gamma:2.2)"
+
+# EXIF orientation tag values -> (rotate 90 deg counter-clockwise k times, then flip left-right)
+_EXIF_ORIENTATIONS = {
+    1: (0, False), 2: (0, True), 3: (2, False), 4: (2, True),
+    5: (3, True), 6: (3, False), 7: (1, True), 8: (1, False),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Transfer functions
+# ---------------------------------------------------------------------------------------------
+
+def parse_encoding(encoding: str) -> tuple[str, float]:
+    """Split an encoding name into (kind, gamma): ``srgb``, ``linear`` or ``gamma:G``."""
+    text = encoding.strip().lower()
+    if text in ("srgb", "linear"):
+        return text, 1.0
+    if text.startswith("gamma:"):
+        try:
+            gamma = float(text.split(":", 1)[1])
+        except ValueError:
+            gamma = -1.0
+        if gamma > 0:
+            return "gamma", gamma
+    raise CaptureError(f"unknown encoding {encoding!r}", fix=ENCODING_HELP)
+
+
+def decode(values: np.ndarray, encoding: str) -> np.ndarray:
+    """Decode values in [0, 1] from ``encoding`` to linear float32."""
+    kind, gamma = parse_encoding(encoding)
+    if kind == "srgb":
+        out = srgb_to_linear(values)
+    elif kind == "gamma":
+        out = np.clip(np.asarray(values, dtype=np.float64), 0, None) ** gamma
+    else:
+        out = np.asarray(values, dtype=np.float64)
+    return out.astype(np.float32)
+
+
+def encode(values: np.ndarray, encoding: str) -> np.ndarray:
+    """Encode linear values to ``encoding`` in [0, 1] (float64)."""
+    kind, gamma = parse_encoding(encoding)
+    if kind == "srgb":
+        return linear_to_srgb(values)
+    v = np.clip(np.asarray(values, dtype=np.float64), 0.0, 1.0)
+    return v ** (1.0 / gamma) if kind == "gamma" else v
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class ImageInfo:
+    """What reading one file found out, besides its pixels."""
+
+    bit_depth: str            # "8", "16", "float"
+    encoding: str             # the encoding the pixels were decoded from
+    orientation: int = 1      # EXIF orientation tag that was applied (1 = none)
+    notes: list[str] = field(default_factory=list)
+
+
+def read_image(path: str | Path, encoding: str | None = None) -> tuple[np.ndarray, ImageInfo]:
+    """Read one image file as linear float32 ``(H, W, C)``.
+
+    Parameters
+    ----------
+    path : path of a JPEG, PNG, TIFF, OpenEXR or Radiance HDR file.
+    encoding : encoding of 8/16-bit files (``srgb`` when None). Ignored for float files,
+        which are linear by definition.
+
+    Raises
+    ------
+    CaptureError naming the file when it is missing or cannot be decoded.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError("image file not found", path,
+                           fix="check the file name in the light file and the folder contents")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".exr":
+            raw, depth = _read_exr(path), "float"
+        elif suffix in (".tif", ".tiff"):
+            raw, depth = _read_tiff(path)
+        else:
+            raw, depth = _read_with_opencv(path)
+    except CaptureError:
+        raise
+    except Exception as exc:  # codecs raise many kinds of errors
+        raise CaptureError(f"cannot decode image ({exc.__class__.__name__}: {exc})", path,
+                           fix="re-export the file, or remove it and its line from the light file")
+    if raw.ndim == 2:
+        raw = raw[..., None]
+    info = ImageInfo(bit_depth=depth, encoding="linear")
+    if raw.shape[2] == 4:
+        raw = raw[..., :3]
+        info.notes.append("alpha channel ignored")
+    elif raw.shape[2] == 2:
+        raw = raw[..., :1]
+        info.notes.append("alpha channel ignored")
+    if depth == "float":
+        pixels = raw.astype(np.float32)
+    else:
+        info.encoding = encoding or "srgb"
+        scale = 255.0 if depth == "8" else 65535.0
+        pixels = decode(raw.astype(np.float64) / scale, info.encoding)
+    if suffix in (".jpg", ".jpeg", ".png", ".tif", ".tiff"):
+        pixels = _apply_exif_orientation(path, pixels, info)
+        _check_colour_profile(path, info)
+    return np.ascontiguousarray(pixels), info
+
+
+def _read_with_opencv(path: Path) -> tuple[np.ndarray, str]:
+    flags = cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION
+    data = np.fromfile(str(path), dtype=np.uint8)  # np.fromfile copes with non-ASCII paths
+    image = cv2.imdecode(data, flags) if data.size else None
+    if image is None:
+        raise CaptureError("cannot decode image (not a valid image file, or truncated)", path,
+                           fix="re-export the file, or remove it and its line from the light file")
+    if image.ndim == 3:
+        image = image[..., ::-1] if image.shape[2] == 3 else image[..., [2, 1, 0, 3]]
+    return np.ascontiguousarray(image), _depth_of(image, path)
+
+
+def _read_tiff(path: Path) -> tuple[np.ndarray, str]:
+    import tifffile
+
+    image = tifffile.imread(str(path))
+    if image.ndim == 3 and image.shape[0] in (1, 3, 4) and image.shape[2] not in (1, 3, 4):
+        image = np.moveaxis(image, 0, -1)  # planar configuration
+    return image, _depth_of(image, path)
+
+
+def _depth_of(image: np.ndarray, path: Path) -> str:
+    if image.dtype == np.uint8:
+        return "8"
+    if image.dtype == np.uint16:
+        return "16"
+    if image.dtype.kind == "f":
+        return "float"
+    raise CaptureError(f"unsupported pixel type {image.dtype}", path,
+                       fix="save the images as 8- or 16-bit integers or 32-bit float")
+
+
+def _read_exr(path: Path) -> np.ndarray:
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as exr:
+        channels = {name: ch.pixels for name, ch in exr.channels().items()}
+    order = [c for c in ("R", "G", "B") if c in channels]
+    if len(order) == 3:
+        planes = [channels[c] for c in order]
+    elif "Y" in channels:
+        planes = [channels["Y"]]
+    elif len(channels) == 1:
+        planes = list(channels.values())
+    else:
+        raise CaptureError(f"EXR channels {sorted(channels)} are not R,G,B or Y", path,
+                           fix="write the image with R, G, B (or a single Y) channel")
+    return np.stack([np.asarray(p, dtype=np.float32) for p in planes], axis=-1)
+
+
+def _open_with_pillow(path: Path):
+    from PIL import Image
+
+    try:
+        return Image.open(path)
+    except Exception:  # Pillow cannot parse every TIFF; metadata is then unknown
+        return None
+
+
+def _apply_exif_orientation(path: Path, pixels: np.ndarray, info: ImageInfo) -> np.ndarray:
+    pil = _open_with_pillow(path)
+    if pil is None:
+        return pixels
+    with pil:
+        orientation = int(pil.getexif().get(0x0112, 1) or 1)
+    if orientation not in _EXIF_ORIENTATIONS or orientation == 1:
+        return pixels
+    turns, flip = _EXIF_ORIENTATIONS[orientation]
+    info.orientation = orientation
+    info.notes.append(f"EXIF orientation {orientation} applied")
+    out = np.rot90(pixels, k=turns, axes=(0, 1))
+    return out[:, ::-1] if flip else out
+
+
+def _check_colour_profile(path: Path, info: ImageInfo) -> None:
+    pil = _open_with_pillow(path)
+    if pil is None:
+        return
+    with pil:
+        icc = pil.info.get("icc_profile")
+    if not icc:
+        return
+    description = _profile_description(icc)
+    if "srgb" in description.lower().replace(" ", "").replace("-", ""):
+        return
+    note = (f"embedded colour profile {description!r} is not sRGB; pixels were decoded as "
+            f"{info.encoding} and the profile's primaries were ignored")
+    info.notes.append(note)
+    warnings.warn(f"{path}: {note}", stacklevel=3)
+
+
+def _profile_description(icc: bytes) -> str:
+    try:
+        from PIL import ImageCms
+
+        return ImageCms.getProfileDescription(ImageCms.ImageCmsProfile(io.BytesIO(icc))).strip()
+    except Exception:
+        return "unreadable profile"
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+# ---------------------------------------------------------------------------------------------
+
+WRITE_FORMATS = {"exr": ".exr", "png16": ".png", "png": ".png", "jpg": ".jpg", "tiff": ".tif"}
+
+
+def write_image(path: str | Path, image: np.ndarray, encoding: str = "srgb",
+                exr_half: bool = False, jpeg_quality: int = 95) -> None:
+    """Write a linear image atomically; the format follows the file extension.
+
+    ``.exr`` (linear, float32 or half, ZIP compressed) and ``.tif`` (linear float32) keep the
+    values exactly; ``.png`` (16-bit) and ``.jpg`` (8-bit) are encoded with ``encoding`` and
+    clipped to [0, 1].
+    """
+    path = Path(path)
+    image = np.asarray(image, dtype=np.float32)
+    if image.ndim == 2:
+        image = image[..., None]
+    suffix = path.suffix.lower()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        if suffix == ".exr":
+            _write_exr(tmp, image, half=exr_half)
+        elif suffix in (".tif", ".tiff"):
+            import tifffile
+
+            tifffile.imwrite(str(tmp), image[..., 0] if image.shape[2] == 1 else image)
+        elif suffix in (".png", ".jpg", ".jpeg"):
+            _write_with_opencv(tmp, image, encoding, suffix, jpeg_quality)
+        else:
+            raise CaptureError(f"cannot write {suffix!r} files", path,
+                               fix="use .exr, .png, .jpg or .tif")
+
+
+def _write_with_opencv(tmp: Path, image: np.ndarray, encoding: str, suffix: str,
+                       jpeg_quality: int) -> None:
+    encoded = encode(image, encoding)
+    if suffix == ".png":
+        codes = np.round(encoded * 65535.0).astype(np.uint16)
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 6]
+    else:
+        codes = np.round(encoded * 255.0).astype(np.uint8)
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+    if codes.shape[2] == 3:
+        codes = codes[..., ::-1]
+    ok, buffer = cv2.imencode(suffix, np.ascontiguousarray(codes), params)
+    if not ok:
+        raise CaptureError("image encoder failed", tmp)
+    buffer.tofile(str(tmp))
+
+
+def _write_exr(tmp: Path, image: np.ndarray, half: bool) -> None:
+    import OpenEXR
+
+    dtype = np.float16 if half else np.float32
+    names = ("R", "G", "B") if image.shape[2] == 3 else ("Y",) if image.shape[2] == 1 else \
+        tuple(f"C{i}" for i in range(image.shape[2]))
+    channels = {name: np.ascontiguousarray(image[..., i].astype(dtype))
+                for i, name in enumerate(names)}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, channels) as exr:
+        exr.write(str(tmp))
+
+
+class atomic_path:
+    """Context manager: yields a temporary path beside ``path``; renames it into place on
+    success and removes it on failure, so a reader never sees a half-written file."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def __enter__(self) -> Path:
+        fd, name = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=self.path.suffix,
+                                    dir=self.path.parent)
+        os.close(fd)
+        self.tmp = Path(name)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            os.chmod(self.tmp, 0o644)
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
+
+
+def read_envmap(path: str | Path) -> np.ndarray:
+    """Read a lat-long HDR environment map as linear float32 ``(H, W, 3)``.
+
+    Negative pixels (some compressed probes have them) are clamped to zero with a warning
+    (METHOD.md, "Output and relighting").
+    """
+    image, _ = read_image(path, encoding="linear")
+    if not np.all(np.isfinite(image)):
+        raise CaptureError("environment map has NaN or Inf pixels", path,
+                           fix="repair the map in an HDR editor")
+    negative = int(np.count_nonzero(image < 0))
+    if negative:
+        warnings.warn(f"{path}: {negative} negative pixel values clamped to zero", stacklevel=2)
+        image = np.maximum(image, 0)
+    if image.shape[2] == 1:
+        image = np.repeat(image, 3, axis=2)
+    return image
