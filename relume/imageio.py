@@ -269,7 +269,11 @@ def write_image(path: str | Path, image: np.ndarray, encoding: str = "srgb",
         elif suffix in (".tif", ".tiff"):
             import tifffile
 
-            tifffile.imwrite(str(tmp), image[..., 0] if image.shape[2] == 1 else image)
+            if image.shape[2] == 3:
+                tifffile.imwrite(str(tmp), image, photometric="rgb")
+            else:
+                tifffile.imwrite(str(tmp), image[..., 0] if image.shape[2] == 1 else image,
+                                 photometric="minisblack")
         elif suffix in (".png", ".jpg", ".jpeg"):
             _write_with_opencv(tmp, image, encoding, suffix, jpeg_quality)
         else:

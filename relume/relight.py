@@ -159,7 +159,9 @@ class RelightingModel:
         q = sphere.normalize(np.atleast_2d(directions))
         w = np.asarray(weights, dtype=np.float64)
         vector = w.ndim == 1
-        w = w.reshape(len(q), -1)
+        w = w[:, None] if vector else w
+        if w.ndim != 2 or len(w) != len(q):
+            raise ValueError(f"{len(q)} directions but weights of shape {np.shape(weights)}")
         total = np.zeros((self.k, w.shape[1]))
         for start in range(0, len(q), _CHUNK):
             b = self._basis_block(q[start:start + _CHUNK])

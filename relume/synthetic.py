@@ -563,8 +563,9 @@ def render(scene: Scene, directions, *, supersample: int = 2, noise_sigma: float
     albedo_px = _pool(geo.albedo.astype(np.float32), S, axis=0).reshape(H, W, 3)
 
     N = geo.normals.astype(np.float32)
-    P = geo.points.astype(np.float32)
-    alb = geo.albedo.astype(np.float32)
+    NT = np.ascontiguousarray(N.T)                   # (3, m): contiguous per-sample rows
+    PT = np.ascontiguousarray(geo.points.T.astype(np.float32))
+    albT = np.ascontiguousarray(geo.albedo.T.astype(np.float32))
     # Occlusion constants per sphere: c = |p - C|^2 - R'^2, +inf on the sphere itself.
     occluders = []
     for k, sph in enumerate(scene.spheres):
@@ -601,8 +602,8 @@ def render(scene: Scene, directions, *, supersample: int = 2, noise_sigma: float
         stop = min(n, start + chunk)
         k = stop - start
         L = D[start:stop].astype(np.float32)
-        ndl = L @ N.T                                   # (k, m)
-        PL = L @ P.T
+        ndl = L @ NT                                    # (k, m)
+        PL = L @ PT
         occ = np.zeros(ndl.shape, dtype=bool)
         for C, c in occluders:
             b = PL - (L @ C)[:, None]
@@ -613,7 +614,17 @@ def render(scene: Scene, directions, *, supersample: int = 2, noise_sigma: float
             shade = np.where(vis, ndl, np.float32(0))
             if ambient:
                 shade += ambient
-            diff_px = _pool(shade[:, :, None] * alb[None], S).reshape(k, H, W, 3)
+            # Fused shade * albedo and sub-sample mean, channel by channel: no (k, m, 3)
+            # temporary (large fresh allocations cost more in page faults than the maths).
+            diff_c = np.empty((k, 3, HW), dtype=np.float32)
+            for ch in range(3):
+                a = albT[ch]
+                np.multiply(shade[:, :HW], a[:HW], out=diff_c[:, ch])
+                for j in range(1, S):
+                    diff_c[:, ch] += shade[:, j * HW:(j + 1) * HW] * a[j * HW:(j + 1) * HW]
+            if S > 1:
+                diff_c *= np.float32(1.0 / S)
+            diff_px = diff_c.transpose(0, 2, 1).reshape(k, H, W, 3)
         if need_spec:
             spec_px = np.zeros((k, H * W, 3), dtype=np.float32)
             if len(glossy):
