@@ -77,12 +77,21 @@ class RelightingModel:
         The capture's light directions.
     full_sphere : bool
         Whether the capture covers both hemispheres.
+    zero_below_horizon : bool
+        Whether basis rows of directions with z <= 0 are zero (dome captures).
     coefficients : ndarray, shape (k, H, W, C), float32
         The model's coefficient images.
+
+    Notes
+    -----
+    ``basis(d) = _basis(d) @ _mix`` where ``_mix`` is an optional (r, k) matrix shared by all
+    queries (the RBF's inverted system); :meth:`combine` applies it once after summing, so a
+    weighted sum over many directions costs ``O(q r + r k)`` instead of ``O(q r k)``.
     """
 
     name = "base"
     hemispherical = False
+    _mix: np.ndarray | None = None
 
     def __init__(self, field: ReflectanceField) -> None:
         if self.hemispherical and field.full_sphere:
@@ -117,13 +126,14 @@ class RelightingModel:
         active = self._active(q)
         if active.all():
             return self._basis(q)
-        rows = self._basis(q[active]) if active.any() else np.zeros((0, self.k))
+        width = self.k if self._mix is None else self._mix.shape[0]
+        rows = self._basis(q[active]) if active.any() else np.zeros((0, width))
         if scipy.sparse.issparse(rows):
             select = scipy.sparse.csr_matrix(
                 (np.ones(active.sum()), (np.flatnonzero(active), np.arange(active.sum()))),
                 shape=(len(q), active.sum()))
             return (select @ rows).tocsr()
-        out = np.zeros((len(q), self.k))
+        out = np.zeros((len(q), width))
         out[active] = rows
         return out
 
@@ -141,7 +151,8 @@ class RelightingModel:
             Zero rows below the horizon for dome captures.
         """
         b = self._basis_block(sphere.normalize(np.atleast_2d(directions)))
-        return b.toarray() if scipy.sparse.issparse(b) else np.asarray(b)
+        b = b.toarray() if scipy.sparse.issparse(b) else np.asarray(b)
+        return b if self._mix is None else b @ self._mix
 
     def combine(self, directions: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """``weights.T @ basis(directions)``, blockwise so that memory stays bounded.
@@ -162,10 +173,12 @@ class RelightingModel:
         w = w[:, None] if vector else w
         if w.ndim != 2 or len(w) != len(q):
             raise ValueError(f"{len(q)} directions but weights of shape {np.shape(weights)}")
-        total = np.zeros((self.k, w.shape[1]))
+        total = np.zeros((self.k if self._mix is None else self._mix.shape[0], w.shape[1]))
         for start in range(0, len(q), _CHUNK):
             b = self._basis_block(q[start:start + _CHUNK])
             total += b.T @ w[start:start + _CHUNK]
+        if self._mix is not None:
+            total = self._mix.T @ total
         return total[:, 0] if vector else total
 
     def apply(self, coefficient_weights: np.ndarray) -> np.ndarray:
@@ -331,7 +344,7 @@ class RBFModel(RelightingModel):
         self.sigma = float(sigma)
         self.regularisation = float(regularisation)
         system = self._phi(self.directions) + self.regularisation * np.eye(len(self.directions))
-        self._solve = np.linalg.inv(system)
+        self._mix = np.linalg.inv(system)
 
     def _phi(self, q: np.ndarray) -> np.ndarray:
         """Normalised Gaussian weights (q, n); computed relative to each row's nearest centre."""
@@ -340,14 +353,15 @@ class RBFModel(RelightingModel):
         return g / g.sum(axis=1, keepdims=True)
 
     def _basis(self, q: np.ndarray) -> np.ndarray:
-        return self._phi(q) @ self._solve
+        return self._phi(q)  # times the inverted system, self._mix, see RelightingModel
 
 
 # --------------------------------------------------------------------------------------------
 # Fitted models: least-squares coefficient images
 # --------------------------------------------------------------------------------------------
 
-def _least_squares(design: np.ndarray, images: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
+def _least_squares(design: np.ndarray, images: np.ndarray, chunk: int | None = None
+                   ) -> np.ndarray:
     """Per-pixel least squares ``min |design @ c - images|``, one pseudo-inverse for all pixels.
 
     Solved in float64 in blocks of pixels, stored as float32.
@@ -356,8 +370,8 @@ def _least_squares(design: np.ndarray, images: np.ndarray, chunk: int = 1 << 18)
     ----------
     design : ndarray, shape (n, k)
     images : ndarray, shape (n, H, W, C)
-    chunk : int
-        Pixel values per block.
+    chunk : int, optional
+        Pixel values per block; default keeps a float64 block near 256 MB.
 
     Returns
     -------
@@ -365,6 +379,7 @@ def _least_squares(design: np.ndarray, images: np.ndarray, chunk: int = 1 << 18)
     """
     pinv = np.linalg.pinv(design.astype(np.float64))
     flat = images.reshape(len(images), -1)
+    chunk = max(1, (1 << 25) // len(images)) if chunk is None else int(chunk)
     out = np.empty((design.shape[1], flat.shape[1]), dtype=np.float32)
     for start in range(0, flat.shape[1], chunk):
         out[:, start:start + chunk] = pinv @ flat[:, start:start + chunk].astype(np.float64)
@@ -610,7 +625,8 @@ def _map_power(envmap: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
         return power
     ho, wo = min(h, size[0]), min(w, size[1])
     rows, cols = _overlap(h, ho), _overlap(w, wo)
-    return np.einsum("ov,vuc,pu->opc", rows, power, cols)
+    power = np.tensordot(rows, power, axes=(1, 0))  # (ho, w, c)
+    return np.moveaxis(np.tensordot(cols, power, axes=(1, 1)), 0, 1)  # (ho, wo, c)
 
 
 def render_envmap(model: RelightingModel, envmap: np.ndarray, rotate_deg: float = 0.0,

@@ -642,14 +642,14 @@ def render(scene: Scene, directions, *, supersample: int = 2, noise_sigma: float
         if need_spec and "specular" in out:
             out["specular"][start:stop] = spec_px
         if "images" in out:
-            img = diff_px + spec_px
+            img = out["images"][start:stop]
+            np.add(diff_px, spec_px, out=img)
             if noise_sigma > 0:
                 for j in range(k):
                     rng = np.random.default_rng((int(noise_seed), start + j))
                     img[j] += np.float32(noise_sigma) * rng.standard_normal((H, W, 3),
                                                                             dtype=np.float32)
                 np.maximum(img, 0, out=img)
-            out["images"][start:stop] = img
         if "highlight" in out:
             out["highlight"][start:stop] = (spec_px @ LUMA) > hl_thresh[None]
         if need_masks:

@@ -246,3 +246,19 @@ def test_expose():
     out = relight.expose(img, -1.0)
     assert out.dtype == np.float32 and np.all(out == 0.5)
     assert np.all(relight.expose(img, 2) == 4.0)
+
+
+def test_linear_clamp_option_lights_from_below_the_horizon(dome):
+    field, _ = make_field(dome, smooth_functions)
+    model = relight.fit(field, "linear", below_horizon="clamp")
+    np.testing.assert_allclose(model.basis([[1.0, 0.0, -0.1]]).sum(), 1.0)
+    with pytest.raises(ValueError, match="below_horizon"):
+        relight.fit(field, "linear", below_horizon="maybe")
+
+
+def test_rbf_parameters(dome):
+    field, _ = make_field(dome, smooth_functions)
+    default = relight.fit(field, "rbf")
+    wide = relight.fit(field, "rbf", sigma_factor=2.0)
+    assert wide.sigma == pytest.approx(2 * default.sigma)
+    assert relight.fit(field, "rbf", sigma=0.3).sigma == 0.3
