@@ -70,11 +70,14 @@ Noise (``noise_sigma``): zero-mean Gaussian, the same sigma on every channel, ad
 from ``numpy.random.default_rng((noise_seed, i))``, so the result does not depend on the chunk
 size.
 
-Performance (measured on this machine, 2 cores, numpy, 2 x 2 supersampling, all outputs):
-256 x 192 x 150 lights in ~2.1 s (~1.6 s with ``outputs=("images",)``); 453 x 211 x 230 lights
-in ~5.8 s (~4.6 s images only). Lights are rendered in chunks (``chunk``, default 8) so the
-working memory stays at ~50 MB per million samples; the outputs themselves are
-``n * H * W * 3 * 4`` bytes per float image stack.
+Performance (measured on the 2-core development machine while it was shared with other jobs
+(load 2-3), numpy, 2 x 2 supersampling, best/typical of three runs):
+256 x 192 x 150 lights: ~2.4 s with ``outputs=("images",)``, ~3-4 s with all outputs;
+453 x 211 x 230 lights: ~2.5-4 s images only, ~5.5-9 s with all outputs. A good part of the
+time is first-touch page faults of the output arrays themselves. Lights are rendered in chunks
+(``chunk``, default 8) so the working memory stays near 60 bytes per sample and light in the
+chunk (~25 MB at 256 x 192); the outputs are ``n * H * W * 3 * 4`` bytes per float image
+stack.
 """
 
 from __future__ import annotations
