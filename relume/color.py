@@ -39,3 +39,21 @@ def luminance(images: np.ndarray) -> np.ndarray:
     if channels == 1:
         return images[..., 0].astype(np.float32)
     return images.mean(axis=-1, dtype=np.float32)
+
+
+def srgb_encode_extended(values: np.ndarray) -> np.ndarray:
+    """The sRGB curve extended to all reals (odd, power law above 1), float64.
+
+    Used where encoded values are modelled rather than stored: the RTI models fit encoded
+    pixels, and an HDR capture must not be clipped at 1 on the way.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    a = np.abs(v)
+    return np.sign(v) * np.where(a <= 0.0031308, a * 12.92, 1.055 * a ** (1 / 2.4) - 0.055)
+
+
+def srgb_decode_extended(values: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`srgb_encode_extended`, float64."""
+    v = np.asarray(values, dtype=np.float64)
+    a = np.abs(v)
+    return np.sign(v) * np.where(a <= 0.04045, a / 12.92, ((a + 0.055) / 1.055) ** 2.4)

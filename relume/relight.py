@@ -21,6 +21,16 @@ Usage::
 
 Dome captures (``field.full_sphere`` False) have no information below the horizon: every model's
 basis rows are zero there, so such light contributes nothing.
+
+Fitting space of the RTI models. RTIBuilder, Relight and RTIViewer fit PTM, HSH and RBF to the
+*encoded* (sRGB) pixel values, and the field's reference numbers for these models are measured
+that way. ``ptm``, ``hsh2``, ``hsh3`` and ``rbf`` therefore default to ``space="srgb"``: the
+coefficients model encoded values (the sRGB curve extended beyond 1 so HDR input is not
+clipped) and a rendering is decoded back to linear radiance. Such a model is no longer linear in
+radiance, so its area and environment lights sum decoded point-light images (fewer quadrature
+samples, see ``quadrature_spacing_deg``). ``space="linear"`` fits linear radiance instead; on
+SynthRTI that is 3-8 dB worse for these models (ringing around highlights), see the issue notes.
+``nearest`` and ``linear`` always blend linear light.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ import scipy.sparse
 from scipy.spatial import cKDTree
 
 from relume import sphere
+from relume.color import srgb_decode_extended, srgb_encode_extended
 from relume.errors import ModelError
 from relume.field import ReflectanceField
 
@@ -92,6 +103,10 @@ class RelightingModel:
     name = "base"
     hemispherical = False
     _mix: np.ndarray | None = None
+    #: what the coefficients model: "linear" radiance, or "srgb" encoded values
+    space = "linear"
+    #: quadrature spacing of area lights; encoded models render each sample, so use fewer
+    quadrature_spacing_deg = 1.0
 
     def __init__(self, field: ReflectanceField) -> None:
         if self.hemispherical and field.full_sphere:
@@ -219,6 +234,8 @@ class RelightingModel:
         d = np.asarray(direction, dtype=np.float64)
         b = self.basis(d).astype(np.float32)
         images = np.tensordot(b, self.coefficients, axes=(1, 0))
+        if self.space == "srgb":
+            images = np.maximum(srgb_decode_extended(images), 0.0).astype(np.float32)
         return images[0] if d.ndim == 1 else images
 
     def render_weighted(self, directions: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -236,7 +253,25 @@ class RelightingModel:
         -------
         ndarray, shape (H, W, C'), float32
         """
-        return self.apply(self.combine(directions, weights))
+        if self.space == "linear":
+            return self.apply(self.combine(directions, weights))
+        return self._sum_decoded(directions, weights)
+
+    def _sum_decoded(self, directions: np.ndarray, weights: np.ndarray,
+                     block: int = 32) -> np.ndarray:
+        """``sum_i weights_i * render(directions_i)`` for models of encoded values."""
+        q = np.atleast_2d(np.asarray(directions, dtype=np.float64))
+        w = np.asarray(weights, dtype=np.float64)
+        w = w[:, None] if w.ndim == 1 else w
+        channels = _broadcast_channels(self.shape[2], w.shape[1])
+        out = np.zeros(self.shape[:2] + (channels,), dtype=np.float64)
+        for start in range(0, len(q), block):
+            images = self.render(q[start:start + block])           # (b, H, W, C)
+            wb = w[start:start + block]
+            for c in range(channels):
+                out[..., c] += np.tensordot(wb[:, min(c, wb.shape[1] - 1)],
+                                            images[..., min(c, self.shape[2] - 1)], axes=(0, 0))
+        return out.astype(np.float32)
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name}: {self.k} coefficient images of {self.shape}>"
@@ -333,9 +368,11 @@ class RBFModel(RelightingModel):
     name = "rbf"
 
     def __init__(self, field: ReflectanceField, sigma: float | None = None,
-                 sigma_factor: float = 1.0, regularisation: float = 1e-6) -> None:
+                 sigma_factor: float = 1.0, regularisation: float = 1e-6,
+                 space: str = "srgb") -> None:
         super().__init__(field)
-        self.coefficients = np.asarray(field.images, dtype=np.float32)
+        _set_space(self, space)
+        self.coefficients = _in_space(field.images, self.space)
         if sigma is None:
             chord, _ = cKDTree(self.directions).query(self.directions, k=2)
             sigma = sigma_factor * float(np.mean(chord[:, 1]))
@@ -386,18 +423,37 @@ def _least_squares(design: np.ndarray, images: np.ndarray, chunk: int | None = N
     return out.reshape((design.shape[1],) + images.shape[1:])
 
 
+def _set_space(model: RelightingModel, space: str) -> None:
+    """Set the fitting space of an RTI model (see the module docstring)."""
+    if space not in ("srgb", "linear"):
+        raise ValueError(f"space must be 'srgb' or 'linear', got {space!r}")
+    model.space = space
+    model.quadrature_spacing_deg = 3.0 if space == "srgb" else 1.0
+
+
+def _in_space(images: np.ndarray, space: str) -> np.ndarray:
+    """The images as the model sees them: linear radiance or extended-sRGB encoded."""
+    if space == "linear":
+        return np.asarray(images, dtype=np.float32)
+    return srgb_encode_extended(images).astype(np.float32)
+
+
 class FittedModel(RelightingModel):
-    """A hemispherical model fitted by least squares to a fixed function basis."""
+    """A hemispherical model fitted by least squares to a fixed function basis.
+
+    ``space`` is "srgb" (default, as the RTI tools fit) or "linear" (module docstring).
+    """
 
     hemispherical = True
 
-    def __init__(self, field: ReflectanceField) -> None:
+    def __init__(self, field: ReflectanceField, space: str = "srgb") -> None:
         super().__init__(field)
+        _set_space(self, space)
         design = self._functions(self.directions)
         if field.n < design.shape[1]:
             raise ModelError(f"{self.name} has {design.shape[1]} coefficients and needs at least "
                              f"as many lights; this capture has {field.n}")
-        self.coefficients = _least_squares(design, field.images)
+        self.coefficients = _least_squares(design, _in_space(field.images, self.space))
 
     def _functions(self, q: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -438,23 +494,23 @@ class HSHModel(FittedModel):
 
     name = "hsh"
 
-    def __init__(self, field: ReflectanceField, order: int = 3) -> None:
+    def __init__(self, field: ReflectanceField, order: int = 3, space: str = "srgb") -> None:
         self.order = int(order)
         self.name = f"hsh{self.order}"
-        super().__init__(field)
+        super().__init__(field, space=space)
 
     def _functions(self, q: np.ndarray) -> np.ndarray:
         return sphere.hsh(q, self.order)
 
 
-def _hsh2(field: ReflectanceField) -> HSHModel:
+def _hsh2(field: ReflectanceField, **params) -> HSHModel:
     """HSH of order 2 (4 coefficients)."""
-    return HSHModel(field, order=2)
+    return HSHModel(field, order=2, **params)
 
 
-def _hsh3(field: ReflectanceField) -> HSHModel:
+def _hsh3(field: ReflectanceField, **params) -> HSHModel:
     """HSH of order 3 (9 coefficients)."""
-    return HSHModel(field, order=3)
+    return HSHModel(field, order=3, **params)
 
 
 #: The relighting methods by name (METHOD.md, "Evaluation protocol": the baselines).
@@ -571,7 +627,7 @@ def render_disc(model: RelightingModel, centre: np.ndarray, radius_deg: float,
     """
     if not 0 < radius_deg <= 180:
         raise ValueError(f"disc radius must be in (0, 180] degrees, got {radius_deg}")
-    n = disc_samples(radius_deg) if samples is None else int(samples)
+    n = disc_samples(radius_deg, model.quadrature_spacing_deg) if samples is None else int(samples)
     dirs = sphere.fibonacci_cap(n, np.radians(radius_deg), centre)
     return model.render_weighted(dirs, np.full(n, 1.0 / n))
 
@@ -668,13 +724,15 @@ def render_envmap(model: RelightingModel, envmap: np.ndarray, rotate_deg: float 
         warnings.warn(f"environment map has {int(np.sum(env < 0))} negative values; clamped "
                       "to zero", stacklevel=2)
         env = np.clip(env, 0.0, None)
+    if model.space != "linear" and size is not None:
+        size = (min(size[0], 32), min(size[1], 64))  # encoded models render every map pixel
     power = _map_power(env, size)
     dirs, _ = envmap_directions(power.shape[0], power.shape[1], rotate_deg)
     dirs, power = dirs.reshape(-1, 3), power.reshape(-1, power.shape[2])
     keep = np.any(power > 0, axis=1)
     if model.zero_below_horizon:
         keep &= dirs[:, 2] > 0
-    return model.apply(model.combine(dirs[keep], power[keep]))
+    return model.render_weighted(dirs[keep], power[keep])
 
 
 def expose(image: np.ndarray, ev: float) -> np.ndarray:

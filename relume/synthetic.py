@@ -101,6 +101,7 @@ __all__ = [
     "SceneRender",
     "Sphere",
     "contact_sheet",
+    "default_names",
     "default_scene",
     "dome_directions",
     "highlight_position",
@@ -791,7 +792,8 @@ def path_directions(start: Sequence[float], end: Sequence[float], steps: int) ->
 def midpoint_directions(directions, count: int | None = None, seed: int = 0) -> np.ndarray:
     """Held-out directions between sparse ones: the normalised midpoints of the edges of the
     spherical Delaunay triangulation of ``directions`` (convex hull with a virtual south pole,
-    pole facets dropped, as in METHOD.md). With ``count``, a seeded random subset of them."""
+    pole facets dropped, as in METHOD.md). With ``count``, a seeded random subset of them (all
+    of them when there are no more than ``count``), in edge order."""
     from scipy.spatial import ConvexHull
 
     d = _as_directions(directions)
