@@ -12,16 +12,39 @@ import numpy as np
 LUMINANCE_WEIGHTS = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 
 
+def _encode_curve(a: np.ndarray) -> np.ndarray:
+    """The sRGB encoding curve on non-negative values (no clipping), same float dtype."""
+    out = np.atleast_1d(a * np.asarray(12.92, a.dtype))
+    high = np.atleast_1d(a > 0.0031308)
+    out[high] = 1.055 * np.power(np.atleast_1d(a)[high], 1 / 2.4) - 0.055
+    return out.reshape(np.shape(a))
+
+
+def _decode_curve(a: np.ndarray) -> np.ndarray:
+    """The sRGB decoding curve on non-negative values (no clipping), same float dtype."""
+    out = np.atleast_1d(a / np.asarray(12.92, a.dtype))
+    high = np.atleast_1d(a > 0.04045)
+    out[high] = np.power((np.atleast_1d(a)[high] + 0.055) / 1.055, 2.4)
+    return out.reshape(np.shape(a))
+
+
+def _as_float(values: np.ndarray) -> np.ndarray:
+    v = np.asarray(values)
+    return v if v.dtype in (np.float32, np.float64) else v.astype(np.float64)
+
+
 def srgb_to_linear(values: np.ndarray) -> np.ndarray:
-    """Decode sRGB-encoded values in [0, 1] to linear light (IEC 61966-2-1), float64."""
-    v = np.asarray(values, dtype=np.float64)
-    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    """Decode sRGB-encoded values in [0, 1] to linear light (IEC 61966-2-1).
+
+    Float32 input stays float32; anything else is computed in float64."""
+    return _decode_curve(np.clip(_as_float(values), 0.0, 1.0))
 
 
 def linear_to_srgb(values: np.ndarray) -> np.ndarray:
-    """Encode linear values to sRGB in [0, 1] (clipped to [0, 1] first), float64."""
-    v = np.clip(np.asarray(values, dtype=np.float64), 0.0, 1.0)
-    return np.where(v <= 0.0031308, v * 12.92, 1.055 * v ** (1 / 2.4) - 0.055)
+    """Encode linear values to sRGB in [0, 1] (clipped to [0, 1] first).
+
+    Float32 input stays float32; anything else is computed in float64."""
+    return _encode_curve(np.clip(_as_float(values), 0.0, 1.0))
 
 
 def to_srgb8(image: np.ndarray) -> np.ndarray:
@@ -42,18 +65,16 @@ def luminance(images: np.ndarray) -> np.ndarray:
 
 
 def srgb_encode_extended(values: np.ndarray) -> np.ndarray:
-    """The sRGB curve extended to all reals (odd, power law above 1), float64.
+    """The sRGB curve extended to all reals (odd, power law above 1).
 
     Used where encoded values are modelled rather than stored: the RTI models fit encoded
     pixels, and an HDR capture must not be clipped at 1 on the way.
     """
-    v = np.asarray(values, dtype=np.float64)
-    a = np.abs(v)
-    return np.sign(v) * np.where(a <= 0.0031308, a * 12.92, 1.055 * a ** (1 / 2.4) - 0.055)
+    v = _as_float(values)
+    return np.copysign(_encode_curve(np.abs(v)), v)
 
 
 def srgb_decode_extended(values: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`srgb_encode_extended`, float64."""
-    v = np.asarray(values, dtype=np.float64)
-    a = np.abs(v)
-    return np.sign(v) * np.where(a <= 0.04045, a / 12.92, ((a + 0.055) / 1.055) ** 2.4)
+    """Inverse of :func:`srgb_encode_extended`."""
+    v = _as_float(values)
+    return np.copysign(_decode_curve(np.abs(v)), v)

@@ -88,13 +88,13 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from relume.color import LUMINANCE_WEIGHTS, linear_to_srgb
 from relume.field import ReflectanceField
 
 __all__ = [
     "DEFAULT_AMBIENT",
     "HIGHLIGHT_ABS",
     "HIGHLIGHT_REL",
-    "LUMA",
     "OUTPUTS",
     "PlaneTexture",
     "Scene",
@@ -112,11 +112,9 @@ __all__ = [
     "render",
     "render_field",
     "ring_directions",
-    "srgb_encode",
 ]
 
 #: Rec. 709 luminance weights on linear RGB.
-LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 #: Default constant ambient term (times albedo): shadows dark but not black.
 DEFAULT_AMBIENT = 0.02
 #: Ground-truth highlight: specular luminance above this share of the albedo luminance ...
@@ -600,7 +598,7 @@ def render(scene: Scene, directions, *, supersample: int = 2, noise_sigma: float
     need_spec = bool(wanted & {"images", "specular", "highlight"})
     need_diff = bool(wanted & {"images", "diffuse"})
     if "highlight" in wanted:
-        hl_thresh = np.maximum(highlight_rel * (albedo_px @ LUMA), highlight_abs)
+        hl_thresh = np.maximum(highlight_rel * (albedo_px @ LUMINANCE_WEIGHTS), highlight_abs)
 
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
@@ -655,7 +653,7 @@ def render(scene: Scene, directions, *, supersample: int = 2, noise_sigma: float
                                                                             dtype=np.float32)
                 np.maximum(img, 0, out=img)
         if "highlight" in out:
-            out["highlight"][start:stop] = (spec_px @ LUMA) > hl_thresh[None]
+            out["highlight"][start:stop] = (spec_px @ LUMINANCE_WEIGHTS) > hl_thresh[None]
         if need_masks:
             lit_frac = _pool(vis, S).reshape(k, H, W)
             lit = lit_frac >= 0.5
@@ -817,12 +815,6 @@ def midpoint_directions(directions, count: int | None = None, seed: int = 0) -> 
 # ---------------------------------------------------------------------------------------------
 
 
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """sRGB transfer function on linear values clipped to [0, 1] (float in [0, 1])."""
-    x = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-
-
 def contact_sheet(images: np.ndarray, columns: int = 3, exposure: float = 1.0,
                   gap: int = 4) -> np.ndarray:
     """Tile ``(n, H, W, C)`` linear images into one sRGB uint8 image (clipped, ``exposure``
@@ -839,7 +831,7 @@ def contact_sheet(images: np.ndarray, columns: int = 3, exposure: float = 1.0,
     for i in range(n):
         r, c = divmod(i, cols)
         y0, x0 = gap + r * (H + gap), gap + c * (W + gap)
-        sheet[y0:y0 + H, x0:x0 + W] = srgb_encode(imgs[i, ..., :3] * exposure)
+        sheet[y0:y0 + H, x0:x0 + W] = linear_to_srgb(imgs[i, ..., :3] * exposure)
     return np.round(sheet * 255.0).astype(np.uint8)
 
 

@@ -5,7 +5,9 @@ import warnings
 import numpy as np
 import pytest
 
+import relume
 from relume import relight, sphere
+from relume.color import srgb_decode_extended
 from relume.errors import ModelError
 from relume.field import ReflectanceField
 
@@ -71,23 +73,35 @@ def test_every_model_shares_the_interface(dome, method):
     assert img.shape == (H, W, C) and img.dtype == np.float32
     b = model.basis(unseen(5))
     assert b.shape == (5, model.k) and model.coefficients.shape == (model.k, H, W, C)
-    np.testing.assert_allclose(model.render(unseen(5)),
-                               np.tensordot(b, model.coefficients, axes=(1, 0)), rtol=1e-5,
-                               atol=1e-6)
+    expected = np.tensordot(b, model.coefficients, axes=(1, 0))
+    if model.space == "srgb":  # RTI models fit encoded values and decode the rendering
+        expected = np.maximum(srgb_decode_extended(expected), 0)
+    np.testing.assert_allclose(model.render(unseen(5)), expected, rtol=1e-5, atol=1e-6)
     assert np.all(model.basis([[0.5, 0.5, -0.2], [1.0, 0.0, 0.0]]) == 0)  # dome: below horizon
 
 
 def test_ptm_is_exact_on_biquadratic_field(dome):
     field, coef = make_field(dome, ptm_functions)
-    model = relight.fit(field, "ptm")
+    model = relight.fit(field, "ptm", space="linear")
     assert model.k == 6
     q = unseen()
     np.testing.assert_allclose(model.render(q), truth(ptm_functions, coef, q), atol=1e-4)
 
 
+def test_srgb_ptm_is_exact_on_field_biquadratic_in_encoded_values(dome):
+    encoded, coef = make_field(dome, ptm_functions)
+    field = relume.ReflectanceField(srgb_decode_extended(encoded.images).astype(np.float32),
+                                    encoded.directions, encoded.names)
+    model = relight.fit(field, "ptm")  # default: fits sRGB-encoded values, as RTI tools do
+    assert model.space == "srgb"
+    q = unseen()
+    expected = np.maximum(srgb_decode_extended(truth(ptm_functions, coef, q)), 0)
+    np.testing.assert_allclose(model.render(q), expected, atol=1e-4)
+
+
 def test_hsh3_is_exact_on_hsh_field(dome):
     field, coef = make_field(dome, lambda d: sphere.hsh(d, 3))
-    model = relight.fit(field, "hsh3")
+    model = relight.fit(field, "hsh3", space="linear")
     assert model.k == 9
     q = unseen()
     np.testing.assert_allclose(model.render(q), truth(lambda d: sphere.hsh(d, 3), coef, q),
@@ -99,7 +113,8 @@ def test_hsh3_is_exact_on_hsh_field(dome):
 def test_interpolating_models_are_exact_at_the_samples(dome, method):
     field, _ = make_field(dome, smooth_functions)
     model = relight.fit(field, method)
-    np.testing.assert_allclose(model.render(dome), field.images, atol=1e-4)
+    expected = np.maximum(field.images, 0) if model.space == "srgb" else field.images
+    np.testing.assert_allclose(model.render(dome), expected, atol=1e-4)
 
 
 def test_linear_is_exact_for_linear_functions_inside_facets(dome):
@@ -115,7 +130,7 @@ def test_linear_is_exact_for_linear_functions_inside_facets(dome):
 
 def test_rbf_is_smooth_between_samples(dense_dome):
     field, coef = make_field(dense_dome, smooth_functions)
-    model = relight.fit(field, "rbf")
+    model = relight.fit(field, "rbf", space="linear")
     q = unseen()
     np.testing.assert_allclose(model.render(q), truth(smooth_functions, coef, q), atol=0.05)
 
