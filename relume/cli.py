@@ -34,6 +34,9 @@ def handle_errors(command):
         except (CaptureError, ModelError, ValueError) as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_BAD_INPUT)
+        except OSError as exc:  # a folder that cannot be written, a full disk
+            click.echo(f"error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
+            sys.exit(EXIT_BAD_INPUT)
     return wrapper
 
 
@@ -94,6 +97,7 @@ def info(capture, plot, **load_kw):
     click.echo(describe_field(field))
     click.echo(ascii_direction_plot(field.directions))
     if plot:
+        Path(plot).parent.mkdir(parents=True, exist_ok=True)
         plot_directions(field.directions, path=plot, title=Path(capture).name)
         click.echo(f"direction plot written to {plot}")
 

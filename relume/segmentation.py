@@ -1,13 +1,25 @@
 """Segmentation of the input images into highlights and shadows (paper section 4).
 
-This module starts with the reference image ``P``; the highlight and shadow maps build on it.
+- :func:`reference_image`: the reference image ``P`` (per-pixel rank quantile);
+- :func:`highlight_masks`: the highlight masks ``M_high`` (section 4.1);
+- :func:`shadow_maps`: the binary shadow maps ``S_i`` by region growing over the graph of
+  neighbouring light directions (section 4.2), with its parts :func:`light_graph`,
+  :func:`smoothed_luminance`, :func:`shadow_seeds` and :func:`grow_lit`;
+- :func:`pack_shadow_maps` / :func:`unpack_shadow_maps`: 1 bit a pixel storage;
+- :func:`shadow_share_per_ring` / :func:`format_ring_report`: the diagnostic of METHOD.md.
 """
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import dataclass
+
+import cv2
 import numpy as np
+from numba import njit, prange
 
 from relume.color import luminance
+from relume.sphere import angle_between, neighbours, triangulate
 
 REFERENCE_QUANTILE = 0.9   # the paper's P_230 of 256 images
 
@@ -38,3 +50,324 @@ def reference_image(images: np.ndarray, quantile: float = REFERENCE_QUANTILE,
         strip = luminance(np.asarray(images[:, top:top + rows_per_chunk]))
         out[top:top + rows_per_chunk] = np.partition(strip, rank, axis=0)[rank]
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Highlights (paper section 4.1)
+# --------------------------------------------------------------------------------------------
+
+#: Absolute floor under ``P`` in the highlight test (linear). With ``f_highlight = 3`` a pixel
+#: must reach at least 0.03 linear (about 49/255 in sRGB) to be a highlight, well above the JPEG
+#: noise and black level of a dark background, masked pixels (0) and deep attached shadow,
+#: where ``P`` is ~0 and the purely relative test would flag every speck of noise; a real
+#: highlight on a dark material (``P`` ~ 0.005) still passes, since highlights are far brighter.
+HIGHLIGHT_P_FLOOR = 0.01
+#: Linear value at or above which a channel counts as sensor-saturated (8-bit 255 -> 1.0).
+SATURATION = 0.999
+
+
+def _box_dilate(mask: np.ndarray, size: int) -> np.ndarray:
+    """Dilate a (H, W) bool mask with a ``size`` x ``size`` box (cv2; size <= 1: no-op)."""
+    if size <= 1:
+        return mask
+    kernel = np.ones((size, size), dtype=np.uint8)
+    return cv2.dilate(mask.view(np.uint8), kernel).view(bool)
+
+
+def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
+                    f_highlight: float = 3.0, p_floor: float = HIGHLIGHT_P_FLOOR,
+                    dilation: int = 5, saturation: float | None = SATURATION,
+                    warn_fraction: float = 0.2) -> np.ndarray:
+    """Highlight masks ``M_high`` of paper section 4.1 (METHOD.md, "Segmentation").
+
+    A pixel of image ``i`` is a highlight when ``lum(R[i]) > f_highlight * max(P, p_floor)``, or
+    when all its channels are sensor-saturated; the mask is then dilated with a
+    ``dilation`` x ``dilation`` box to take in the haze around highlights. Image by image, so
+    memory stays at one image.
+
+    Parameters
+    ----------
+    images : (n, H, W, C) linear images ``R`` (array or array-like indexable by image).
+    reference : (H, W) reference luminance ``P`` (:func:`reference_image`); None computes it.
+    f_highlight : threshold factor over ``P`` (paper: 2 or 4; METHOD.md picks 3).
+    p_floor : absolute floor under ``P`` (linear), so black backgrounds and masked pixels never
+        become highlights (see :data:`HIGHLIGHT_P_FLOOR`).
+    dilation : box size of the dilation (paper: 3x3 or 5x5; default 5).
+    saturation : linear value at or above which a channel counts as saturated; pixels with all
+        channels saturated are highlights. None disables the test (HDR inputs, whose values
+        above 1 are real radiance, not clipping).
+    warn_fraction : warn (naming the image) when more than this share of an image is masked.
+
+    Returns
+    -------
+    (n, H, W) bool: True where image ``i`` holds highlight (to be hole-filled).
+    """
+    n, height, width = images.shape[:3]
+    if reference is None:
+        reference = reference_image(images)
+    threshold = np.float32(f_highlight) * np.maximum(np.asarray(reference, np.float32),
+                                                     np.float32(p_floor))
+    out = np.empty((n, height, width), dtype=bool)
+    for i in range(n):
+        image = np.asarray(images[i])
+        mask = luminance(image) > threshold
+        if saturation is not None:
+            mask |= np.all(image >= saturation, axis=-1)
+        out[i] = _box_dilate(mask, int(dilation))
+        share = out[i].mean()
+        if share > warn_fraction:
+            warnings.warn(f"highlight mask of image {i} covers {100 * share:.0f}% of the image "
+                          f"(> {100 * warn_fraction:.0f}%): hole filling will invent most of it; "
+                          "check the exposure or raise f_highlight", stacklevel=2)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Shadows (paper section 4.2)
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LightGraph:
+    """The neighbour graph of the light directions in CSR form, with per-edge growth factors.
+
+    Attributes
+    ----------
+    indptr : (n + 1,) int64; the neighbours of light ``i`` are ``indices[indptr[i]:indptr[i+1]]``.
+    indices : (2 e,) int64 neighbour indices (each edge in both directions).
+    factors : (2 e,) float32 ``f_lit ** (angle(i, j) / spacing)`` of each directed edge.
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    factors: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Number of lights."""
+        return len(self.indptr) - 1
+
+
+def light_graph(directions: np.ndarray, f_lit: float = 0.75, spacing_deg: float = 10.0,
+                full_sphere: bool = False) -> LightGraph:
+    """The graph of neighbouring light directions (the triangulation's edges; METHOD.md) with the
+    region-growing factor ``f_lit ** (angle / spacing_deg)`` on every edge (paper section 4.2).
+
+    Parameters
+    ----------
+    directions : (n, 3) light directions.
+    f_lit : growth factor for lights ``spacing_deg`` apart (paper: 0.66-0.9; METHOD.md: 0.75).
+    spacing_deg : the light spacing ``f_lit`` was tuned for (paper: ~10 deg).
+    full_sphere : triangulate as a light stage (plain hull) instead of a dome.
+    """
+    tri = triangulate(directions, full_sphere=full_sphere)
+    adjacency = neighbours(tri)
+    indptr = np.zeros(tri.n + 1, dtype=np.int64)
+    indptr[1:] = np.cumsum([len(a) for a in adjacency])
+    indices = np.concatenate(adjacency).astype(np.int64)
+    source = np.repeat(np.arange(tri.n), np.diff(indptr))
+    angle = np.degrees(angle_between(tri.vertices[source], tri.vertices[indices]))
+    factors = np.power(float(f_lit), angle / float(spacing_deg)).astype(np.float32)
+    return LightGraph(indptr, indices, factors)
+
+
+def smoothed_luminance(images: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """``L = lum(D)`` with each image pre-smoothed by a Gaussian of ``sigma`` px (paper 4.2:
+    "a prefiltered version" against camera noise). Accepts (n, H, W, C) images or (n, H, W)
+    luminances; returns (n, H, W) float32."""
+    n = images.shape[0]
+    out = np.empty(images.shape[:3], dtype=np.float32)
+    for i in range(n):
+        image = np.asarray(images[i])
+        lum = luminance(image) if image.ndim == 3 else image.astype(np.float32)
+        out[i] = cv2.GaussianBlur(lum, (0, 0), sigma) if sigma > 0 else lum
+    return out
+
+
+def shadow_seeds(lum: np.ndarray, quantile: float = REFERENCE_QUANTILE,
+                 rows_per_chunk: int = 64) -> np.ndarray:
+    """Seeds of the lit regions (METHOD.md): ``S[i] = L[i] >= P_D``, with ``P_D`` the rank
+    quantile of ``L`` per pixel, plus each pixel's brightest direction.
+
+    Parameters
+    ----------
+    lum : (n, H, W) float luminance ``L``.
+    quantile : rank quantile of ``P_D`` (same as for ``P``; paper: 230 of 256).
+
+    Returns
+    -------
+    (n, H, W) bool.
+    """
+    n, height, _ = lum.shape
+    rank = int(round(quantile * (n - 1)))
+    seeds = np.empty(lum.shape, dtype=bool)
+    for top in range(0, height, rows_per_chunk):
+        strip = lum[:, top:top + rows_per_chunk]
+        p_d = np.partition(strip, rank, axis=0)[rank]
+        s = strip >= p_d
+        np.put_along_axis(s, np.argmax(strip, axis=0)[None], True, axis=0)
+        seeds[:, top:top + rows_per_chunk] = s
+    return seeds
+
+
+@njit(cache=True, parallel=True)
+def _grow_pixels(lum, lit, indptr, indices, factors, block):  # pragma: no cover - numba
+    """Per pixel (rows of ``lum``/``lit``, shape (m, n)), grow the lit set over the light graph
+    by a worklist: every lit light ``j`` is visited once and lights up each shadowed neighbour
+    ``i`` with ``lum[i] > factor(j, i) * lum[j]``. In place on ``lit``."""
+    m, n = lum.shape
+    for b in prange((m + block - 1) // block):
+        queue = np.empty(n, dtype=np.int64)
+        for p in range(b * block, min(m, (b + 1) * block)):
+            head = 0
+            tail = 0
+            for i in range(n):
+                if lit[p, i]:
+                    queue[tail] = i
+                    tail += 1
+            while head < tail:
+                j = queue[head]
+                head += 1
+                limit_base = lum[p, j]
+                for e in range(indptr[j], indptr[j + 1]):
+                    i = indices[e]
+                    if not lit[p, i] and lum[p, i] > factors[e] * limit_base:
+                        lit[p, i] = True
+                        queue[tail] = i
+                        tail += 1
+
+
+def grow_lit(seeds: np.ndarray, lum: np.ndarray, graph: LightGraph,
+             pixels_per_chunk: int = 16384) -> np.ndarray:
+    """Region growing of the lit regions over the light graph (paper section 4.2).
+
+    Repeats until nothing changes: a shadowed light ``i`` of a pixel with a lit neighbour ``j``
+    becomes lit when ``L[i] > f_lit ** (angle(i, j) / spacing) * L[j]``. Implemented per pixel as
+    a worklist over the graph (numba, parallel over pixels); the rule is monotone, so the result
+    is the least fixed point containing the seeds, independent of the visiting order, and
+    ``grow_lit(grow_lit(s)) == grow_lit(s)``.
+
+    Parameters
+    ----------
+    seeds : (n, H, W) bool initial lit labels.
+    lum : (n, H, W) float luminance ``L``.
+    graph : :class:`LightGraph` of the n lights.
+    pixels_per_chunk : pixels transposed to (pixel, light) order at a time (memory).
+
+    Returns
+    -------
+    (n, H, W) bool lit map ``S`` (True = lit).
+    """
+    n = lum.shape[0]
+    if seeds.shape != lum.shape or graph.n != n:
+        raise ValueError(f"seeds {seeds.shape}, luminance {lum.shape} and the graph of "
+                         f"{graph.n} lights must agree")
+    flat_lum = lum.reshape(n, -1)
+    flat_seeds = seeds.reshape(n, -1)
+    out = np.empty(flat_seeds.shape, dtype=bool)
+    for start in range(0, flat_lum.shape[1], pixels_per_chunk):
+        sl = slice(start, start + pixels_per_chunk)
+        chunk_lum = np.ascontiguousarray(flat_lum[:, sl].T, dtype=np.float32)
+        chunk_lit = np.ascontiguousarray(flat_seeds[:, sl].T)
+        _grow_pixels(chunk_lum, chunk_lit, graph.indptr, graph.indices, graph.factors, 256)
+        out[:, sl] = chunk_lit.T
+    return out.reshape(seeds.shape)
+
+
+def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = 0.75,
+                spacing_deg: float = 10.0, quantile: float = REFERENCE_QUANTILE,
+                presmooth_sigma: float = 1.0, full_sphere: bool = False,
+                initial: np.ndarray | None = None) -> np.ndarray:
+    """Binary shadow maps ``S_i`` of paper section 4.2 (METHOD.md, "Segmentation").
+
+    Per pixel, region growing of the lit regions over the graph of neighbouring light
+    directions, on ``L = lum(D)`` pre-smoothed with a Gaussian: seeds ``L[i] >= P_D`` (``P_D``
+    the rank quantile of ``L``) and each pixel's brightest direction; a shadowed ``i`` with a lit
+    neighbour ``j`` becomes lit when ``L[i] > f_lit ** (angle(i, j) / spacing_deg) * L[j]``,
+    until nothing changes. Use the highlight-free images ``D``, not ``R``, so that a highlight at
+    ``j`` does not mark ``i`` as shadow.
+
+    Parameters
+    ----------
+    diffuse : (n, H, W, C) highlight-free linear images ``D``, or their (n, H, W) luminance.
+    directions : (n, 3) light directions.
+    f_lit : growth factor for lights ``spacing_deg`` apart (paper: 0.66-0.9; METHOD.md: 0.75).
+    spacing_deg : light spacing ``f_lit`` refers to (paper: ~10 deg); the exponent keeps the
+        test's meaning on sparser domes.
+    quantile : rank quantile of the seeds' threshold ``P_D`` (paper: 230 of 256).
+    presmooth_sigma : Gaussian pre-smoothing of ``L`` in pixels (0: none).
+    full_sphere : the lights cover both hemispheres (light stage triangulation).
+    initial : optional (n, H, W) bool labels added to the seeds (e.g. a previous result).
+
+    Returns
+    -------
+    (n, H, W) bool: True = lit, False = shadow.
+    """
+    lum = smoothed_luminance(diffuse, presmooth_sigma)
+    if len(directions) != lum.shape[0]:
+        raise ValueError(f"{lum.shape[0]} images but {len(directions)} light directions")
+    seeds = shadow_seeds(lum, quantile)
+    if initial is not None:
+        seeds |= np.asarray(initial, dtype=bool)
+    graph = light_graph(directions, f_lit, spacing_deg, full_sphere)
+    return grow_lit(seeds, lum, graph)
+
+
+def pack_shadow_maps(lit: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Pack (n, H, W) bool maps to bits (``np.packbits`` along the pixel axis): 1 bit a pixel.
+
+    Returns
+    -------
+    packed : (n, ceil(H * W / 8)) uint8.
+    shape : the original shape, for :func:`unpack_shadow_maps`.
+    """
+    lit = np.asarray(lit, dtype=bool)
+    return np.packbits(lit.reshape(lit.shape[0], -1), axis=1), tuple(lit.shape)
+
+
+def unpack_shadow_maps(packed: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Inverse of :func:`pack_shadow_maps`: (n, H, W) bool."""
+    count = int(np.prod(shape[1:]))
+    return np.unpackbits(packed, axis=1, count=count).reshape(shape).view(bool)
+
+
+def shadow_share_per_ring(lit: np.ndarray, directions: np.ndarray, ring_width_deg: float = 10.0,
+                          mask: np.ndarray | None = None) -> list[tuple[float, float, int, float]]:
+    """Share of pixels labelled shadow per elevation ring of the lights (METHOD.md: the first
+    thing to look at when results are poor).
+
+    Parameters
+    ----------
+    lit : (n, H, W) bool shadow maps (True = lit).
+    directions : (n, 3) light directions.
+    ring_width_deg : width ``w`` of the elevation bins. Bins are centred on multiples of ``w``,
+        ``[(k - 1/2) w, (k + 1/2) w)``, so that nominal rings (10, 30, 50 deg), which light files
+        give as 9.998 or 30.001, fall mid-bin.
+    mask : optional (H, W) bool: count only these pixels (e.g. the object, not the background).
+
+    Returns
+    -------
+    list of ``(elevation_lo, elevation_hi, count, share_shadow)`` for the non-empty rings, from
+    the lowest up; ``count`` is the number of lights in the ring.
+    """
+    d = np.asarray(directions, dtype=np.float64)
+    elevation = np.degrees(np.arcsin(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1, 1)))
+    w = float(ring_width_deg)
+    ring = np.floor(elevation / w + 0.5).astype(int)
+    flat = lit.reshape(lit.shape[0], -1)
+    if mask is not None:
+        flat = flat[:, np.asarray(mask, dtype=bool).ravel()]
+    shadow = 1.0 - flat.mean(axis=1) if flat.shape[1] else np.zeros(len(flat))
+    report = []
+    for k in np.unique(ring):
+        sel = ring == k
+        lo, hi = max((k - 0.5) * w, -90.0), min((k + 0.5) * w, 90.0)
+        report.append((lo, hi, int(sel.sum()), float(shadow[sel].mean())))
+    return report
+
+
+def format_ring_report(rings: list[tuple[float, float, int, float]]) -> str:
+    """A text table of :func:`shadow_share_per_ring`."""
+    lines = ["elevation (deg)  lights  shadow share"]
+    for lo, hi, count, share in rings:
+        lines.append(f"  {lo:5.1f} - {hi:5.1f}  {count:6d}  {100 * share:10.1f}%")
+    return "\n".join(lines)

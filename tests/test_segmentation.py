@@ -1,0 +1,144 @@
+"""Segmentation (paper section 4; METHOD.md "Segmentation"), checked against the analytic
+renderer, which knows the true highlights and visibility."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from relume import synthetic
+from relume.color import luminance
+from relume.segmentation import (format_ring_report, grow_lit, highlight_masks, light_graph,
+                                 pack_shadow_maps, reference_image, shadow_maps, shadow_seeds,
+                                 shadow_share_per_ring, smoothed_luminance, unpack_shadow_maps)
+
+WIDTH, HEIGHT = 96, 72
+SYNTHRTI_RINGS = ([10, 30, 50, 70, 90], [18, 12, 10, 8, 1])   # the 49-light SynthRTI dome
+
+
+@pytest.fixture(scope="module")
+def dome():
+    """The default scene under a 120-light dome, with the ground truth."""
+    scene = synthetic.default_scene(WIDTH, HEIGHT)
+    return synthetic.render(scene, synthetic.dome_directions(120),
+                            outputs=("images", "diffuse", "specular", "highlight", "cast_shadow",
+                                     "penumbra"))
+
+
+@pytest.fixture(scope="module")
+def dome_masks(dome):
+    return highlight_masks(dome.images, reference_image(dome.images))
+
+
+@pytest.fixture(scope="module")
+def dome_lit(dome):
+    return shadow_maps(dome.diffuse, dome.directions)
+
+
+@pytest.fixture(scope="module")
+def matte_rings():
+    """A plane without spheres (matte, no cast shadow) under the SynthRTI-like dome, with noise."""
+    scene = synthetic.default_scene(WIDTH, HEIGHT)
+    scene.spheres = []
+    directions = synthetic.ring_directions(*SYNTHRTI_RINGS)
+    return synthetic.render(scene, directions, outputs=("images",), noise_sigma=0.003)
+
+
+# --- highlights ------------------------------------------------------------------------------
+
+def test_highlight_masks_cover_true_specular(dome, dome_masks):
+    clear = luminance(dome.specular) > 0.5 * luminance(dome.albedo)[None]
+    assert clear.sum() > 1000
+    assert dome_masks[clear].mean() >= 0.95
+    assert dome_masks[dome.highlight].mean() >= 0.95
+
+
+def test_highlight_masks_few_false_positives_on_plane(dome, dome_masks):
+    plane = dome.surface_id == -1
+    # the dilation may legitimately spill 2 px from a sphere's highlight onto the plane
+    near = np.stack([cv2.dilate(h.view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
+                     for h in dome.highlight])
+    false = dome_masks & plane[None] & ~near
+    assert false.sum() / (plane.sum() * len(dome_masks)) < 0.01
+
+
+def test_black_background_never_highlight(dome):
+    images = dome.images.copy()
+    rng = np.random.default_rng(0)
+    images[:, :, :12] = np.abs(rng.normal(0, 0.004, images[:, :, :12].shape))  # dark, noisy
+    images[:, 30:40, 4:8] = 0.0                                               # masked
+    masks = highlight_masks(images, reference_image(images))
+    assert not masks[:, :, :10].any()
+
+
+def test_saturated_pixel_is_highlight():
+    images = np.full((6, 16, 16, 3), 0.9, np.float32)     # P = 0.9: 1.0 is no highlight by ratio
+    images[2, 4, 4] = 1.0                                 # all channels clipped
+    images[3, 4, 4] = (1.0, 1.0, 0.5)                     # two channels only: not saturated
+    masks = highlight_masks(images, reference_image(images))
+    assert masks[2, 2:7, 2:7].all() and masks[2].sum() == 25   # the pixel, dilated 5x5
+    assert not masks[3].any()
+    assert not highlight_masks(images, reference_image(images), saturation=None).any()
+
+
+def test_highlight_warns_naming_the_image(dome):
+    images = dome.images[:12].copy()
+    images[3] *= 20.0
+    with pytest.warns(UserWarning, match="image 3 "):
+        highlight_masks(images, reference_image(dome.images))
+
+
+# --- shadows ---------------------------------------------------------------------------------
+
+def test_shadow_maps_match_true_cast_shadows(dome, dome_lit):
+    elevation = np.degrees(np.arcsin(dome.directions[:, 2]))
+    # evaluation region: plane pixels away from shadow boundaries, lights above 20 deg
+    region = ((dome.surface_id == -1)[None] & ~dome.penumbra
+              & (elevation > 20)[:, None, None])
+    found = ~dome_lit & region
+    truth = dome.cast_shadow & region
+    assert truth.sum() > 5000
+    iou = (found & truth).sum() / (found | truth).sum()
+    assert iou >= 0.9
+
+
+def test_shadow_maps_order_independent(dome, dome_lit):
+    order = np.random.default_rng(1).permutation(len(dome.directions))
+    permuted = shadow_maps(dome.diffuse[order], dome.directions[order])
+    np.testing.assert_array_equal(permuted, dome_lit[order])
+
+
+def test_grow_lit_is_a_fixed_point(dome, dome_lit):
+    lum = smoothed_luminance(dome.diffuse)
+    graph = light_graph(dome.directions)
+    seeds = shadow_seeds(lum)
+    assert (dome_lit >= seeds).all()                        # growth only adds lit labels
+    np.testing.assert_array_equal(grow_lit(dome_lit, lum, graph), dome_lit)
+    np.testing.assert_array_equal(shadow_maps(dome.diffuse, dome.directions, initial=dome_lit),
+                                  dome_lit)
+
+
+def test_brightest_direction_is_always_lit():
+    lum = np.zeros((5, 2, 3), np.float32)
+    lum[2, 0, 0] = 1.0
+    seeds = shadow_seeds(lum, quantile=1.0)
+    assert seeds[2, 0, 0] and seeds.sum(axis=0).min() >= 1
+
+
+def test_matte_plane_has_no_shadow_above_grazing(matte_rings):
+    lit = shadow_maps(matte_rings.images, matte_rings.directions)
+    rings = shadow_share_per_ring(lit, matte_rings.directions)
+    assert [r[:3] for r in rings] == [(5.0, 15.0, 18), (25.0, 35.0, 12), (45.0, 55.0, 10),
+                                      (65.0, 75.0, 8), (85.0, 90.0, 1)]
+    for lo, _, _, share in rings:
+        if lo > 10:                                         # above the grazing 10 deg ring
+            assert share < 0.02, format_ring_report(rings)
+    assert "shadow share" in format_ring_report(rings)
+
+
+def test_pack_unpack_round_trip():
+    lit = np.random.default_rng(0).random((4, 7, 5)) > 0.5    # 35 px: not a multiple of 8
+    packed, shape = pack_shadow_maps(lit)
+    assert packed.dtype == np.uint8 and packed.shape == (4, 5)
+    np.testing.assert_array_equal(unpack_shadow_maps(packed, shape), lit)
