@@ -263,6 +263,37 @@ def evaluate(capture, test_capture, holdout, methods, is_path, json_path, figure
 
 
 @main.command()
+@click.argument("capture", type=click.Path())
+@load_options
+@click.option("-o", "--output", required=True, type=click.Path(), help="Output folder.")
+@click.option("--config", "config_file", type=click.Path(), default=None,
+              help="Configuration JSON (f_highlight, f_lit, ...); defaults are the paper's.")
+@click.option("--workers", type=int, default=None, help="Processes for hole filling (default: all cores).")
+@click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
+@handle_errors
+def segment(capture, output, config_file, workers, overwrite, **load_kw):
+    """Segment CAPTURE into highlights and shadows (paper section 4) and write the maps."""
+    import os
+    import time
+
+    from relume.config import Config
+    from relume.maps import describe, write_segmentation
+    from relume.segmentation import segment_field
+
+    if Path(output).exists() and not overwrite:
+        raise CaptureError("output already exists", output, fix="choose a new folder or pass --overwrite")
+    config = Config.from_file(config_file) if config_file else Config()
+    field = _load(capture, **load_kw)
+    start = time.perf_counter()
+    seg = segment_field(field, config, workers=workers or os.cpu_count() or 1, progress=True)
+    click.echo(f"segmented {field.n} images in {time.perf_counter() - start:.1f} s", err=True)
+    click.echo(describe(seg, field))
+    write_segmentation(field, seg, output, config=config, overwrite=overwrite)
+    click.echo(f"wrote {output}/ (reference.exr, highlight_mask/, shadow/, diffuse/, highlight/, "
+               f"maps.zarr, montage.png)")
+
+
+@main.command()
 @click.option("-o", "--output", default="out/demo", show_default=True, type=click.Path())
 @click.option("--lights", default=120, show_default=True, help="Sparse training lights.")
 @click.option("--test-lights", default=30, show_default=True, help="Held-out lights.")

@@ -6,7 +6,9 @@
   neighbouring light directions (section 4.2), with its parts :func:`light_graph`,
   :func:`smoothed_luminance`, :func:`shadow_seeds` and :func:`grow_lit`;
 - :func:`pack_shadow_maps` / :func:`unpack_shadow_maps`: 1 bit a pixel storage;
-- :func:`shadow_share_per_ring` / :func:`format_ring_report`: the diagnostic of METHOD.md.
+- :func:`shadow_share_per_ring` / :func:`format_ring_report`: the diagnostic of METHOD.md;
+- :func:`separate_highlights`: ``D`` by exemplar-based hole filling and ``H = max(R - D, 0)``;
+- :func:`segment_field`: all of it for a field, as a :class:`Segmentation`.
 """
 
 from __future__ import annotations
@@ -371,3 +373,137 @@ def format_ring_report(rings: list[tuple[float, float, int, float]]) -> str:
     for lo, hi, count, share in rings:
         lines.append(f"  {lo:5.1f} - {hi:5.1f}  {count:6d}  {100 * share:10.1f}%")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole segmentation of a field (paper section 4)
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Segmentation:
+    """What the segmentation decided for every input image (paper section 4).
+
+    Attributes
+    ----------
+    reference : (H, W) float32, the reference luminance ``P``.
+    highlight_mask : (n, H, W) bool, the dilated highlight masks ``M_high``.
+    diffuse : (n, H, W, C) float32, the highlight-free images ``D`` (hole-filled).
+    highlight : (n, H, W, C) float32, the highlight layers ``H = max(R - D, 0)``, zero outside
+        the masks.
+    lit : (n, H, W) bool, the shadow maps ``S`` (True = lit).
+    """
+
+    reference: np.ndarray
+    highlight_mask: np.ndarray
+    diffuse: np.ndarray
+    highlight: np.ndarray
+    lit: np.ndarray
+
+
+def exemplar_neighbours(directions: np.ndarray, full_sphere: bool = False,
+                        most: int = 6) -> list[np.ndarray]:
+    """For every light, the neighbouring directions whose images lend exemplars to its hole
+    filling (paper 4.1: "the images for neighbouring light configurations"): its neighbours on
+    the triangulation, nearest first, at most ``most``."""
+    tri = triangulate(directions, full_sphere=full_sphere)
+    out = []
+    for i, nbrs in enumerate(neighbours(tri)):
+        order = np.argsort(angle_between(directions[nbrs], directions[i]))
+        out.append(np.asarray(nbrs)[order][:most])
+    return out
+
+
+def separate_highlight(images: np.ndarray, masks: np.ndarray, index: int, exemplars: np.ndarray,
+                       radius: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``D[i]`` and ``H[i]`` of one image (paper 4.1): the masked pixels are hole-filled from the
+    image itself and from the images ``exemplars`` (their own highlight pixels excluded), and
+    ``H[i] = max(R[i] - D[i], 0)`` inside the mask."""
+    from relume.inpaint import fill_holes
+
+    image, hole = np.asarray(images[index], dtype=np.float32), masks[index]
+    if not hole.any():
+        return image.copy(), np.zeros_like(image)
+    diffuse = fill_holes(image, hole, exemplars=np.asarray(images[exemplars], dtype=np.float32),
+                         exemplar_valid=~masks[exemplars], radius=radius, seed=seed)
+    highlight = np.where(hole[..., None], np.maximum(image - diffuse, 0.0), 0.0).astype(np.float32)
+    return diffuse.astype(np.float32), highlight
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(images, masks, radius):  # pragma: no cover - runs in worker processes
+    _WORKER.update(images=images, masks=masks, radius=radius)
+
+
+def _separate_in_worker(task):  # pragma: no cover - runs in worker processes
+    index, exemplars, seed = task
+    return index, separate_highlight(_WORKER["images"], _WORKER["masks"], index, exemplars,
+                                     _WORKER["radius"], seed)
+
+
+def separate_highlights(images: np.ndarray, masks: np.ndarray, directions: np.ndarray,
+                        full_sphere: bool = False, radius: int = 3, seed: int = 0,
+                        workers: int = 1, progress: bool = False
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """``D`` and ``H`` of every image (paper 4.1), image by image, in ``workers`` processes.
+
+    Image ``i`` uses the seed ``seed + i``, so the result does not depend on ``workers``.
+    """
+    diffuse = np.empty(images.shape, dtype=np.float32)
+    highlight = np.empty(images.shape, dtype=np.float32)
+    tasks = [(i, nbrs, seed + i) for i, nbrs in
+             enumerate(exemplar_neighbours(directions, full_sphere))]
+    bar = _progress_bar(len(tasks), progress, "highlight separation")
+    if workers <= 1:
+        results = ((i, separate_highlight(images, masks, i, nbrs, radius, s)) for i, nbrs, s in tasks)
+        for i, (d, h) in results:
+            diffuse[i], highlight[i] = d, h
+            bar.update()
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        context = multiprocessing.get_context("fork")
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
+                                 initargs=(images, masks, radius)) as pool:
+            for i, (d, h) in pool.map(_separate_in_worker, tasks, chunksize=4):
+                diffuse[i], highlight[i] = d, h
+                bar.update()
+    bar.close()
+    return diffuse, highlight
+
+
+def _progress_bar(total: int, enabled: bool, label: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=label, unit="img", leave=False, disable=None if enabled else True)
+
+
+def segment_field(field, config=None, workers: int = 1, progress: bool = False) -> Segmentation:
+    """Segment a reflectance field (paper section 4, METHOD.md "Segmentation").
+
+    ``P`` (rank quantile), highlight masks (``f_highlight`` over ``max(P, p_floor)``, dilated),
+    hole-filled ``D`` and ``H = max(R - D, 0)``, then shadow maps by region growing on
+    ``lum(D)`` over the neighbour graph of light directions.
+
+    Parameters
+    ----------
+    field : ReflectanceField
+    config : relume.config.Config, optional (the paper's defaults)
+    workers : processes for the hole filling
+    progress : show progress bars
+    """
+    from relume.config import Config
+
+    config = config or Config()
+    reference = reference_image(field.images, config.reference_quantile)
+    masks = highlight_masks(field.images, reference, f_highlight=config.f_highlight,
+                            dilation=config.highlight_dilation)
+    diffuse, highlight = separate_highlights(field.images, masks, field.directions,
+                                             field.full_sphere, seed=config.seed,
+                                             workers=workers, progress=progress)
+    lit = shadow_maps(diffuse, field.directions, f_lit=config.f_lit,
+                      spacing_deg=config.f_lit_spacing_deg, quantile=config.reference_quantile,
+                      full_sphere=field.full_sphere)
+    return Segmentation(reference, masks, diffuse, highlight, lit)

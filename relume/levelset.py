@@ -1,0 +1,383 @@
+"""Shadow-map interpolation by level-set image blending (paper section 5.2, Whitaker 2000).
+
+Given the binary shadow maps ``S_i`` and ``S_j`` of two neighbouring light directions, the
+shadow map of the half-way direction is the *meeting image* of two images evolved towards each
+other (Whitaker, "A level-set approach to image blending", IEEE TIP 9(11), 2000)::
+
+    du/dt = |grad u| (v - u),        u(0) = G_sigma * S_i
+    dv/dt = |grad v| (u - v),        v(0) = G_sigma * S_j
+
+re-quantised at 0.5. Why it gives the half-way shape: a level set ``{u = c}`` moves along its
+normal with speed ``-u_t / |grad u|``; with ``u_t = |grad u| (v - u)`` the lit region of ``u``
+grows where ``v > u`` (inside the other map's lit region) and shrinks where ``v < u``, each front
+at speed ``|v - u|`` (about 1/2 on the 0.5 level set, while the other map is still saturated
+there). Both fronts move towards each other at the same speed, so in 1-D a step at ``a`` and a
+step at ``b`` meet exactly at ``(a + b) / 2``; in 2-D a translated blob meets close to its
+half-way position. Pixels where the two images agree never change (``u_t = v_t = 0`` where
+``u = v``), so fixed structures stay fixed, and only the region where the maps differ has to be
+evolved. The equations are symmetric under ``u -> 1 - u``, so evolving the lit region (``S = 1``
+lit, the convention here) or the shadow region is the same computation.
+
+As in the paper (section 5.2), the gradient uses **central differences** instead of Whitaker's
+up-wind scheme; time stepping is explicit Euler. Implementation choices, each measured in
+``tests/test_levelset.py``:
+
+* ``dt = 0.5`` (default). Explicit Euler with central differences is only conditionally
+  stable here: on discs moving 9 px it stayed bounded with a monotonically decreasing
+  ``mean |u - v|`` (and the same blend as ``dt = 0.1``) whenever ``dt * max |grad u| <= 0.54``,
+  for pre-smoothing sigma 0, 0.5, 1 and 2, and blew up (values far outside [0, 1]) from
+  products of 0.72-1.15 on. With sigma = 1 (``max |grad| = 0.36``) that is stable to
+  ``dt = 1.5`` and unstable at 2, matching METHOD.md's "stable up to dt ~1". ``dt = 0.5`` keeps
+  a factor 3 of margin at a cost of ~130 steps for a 9 px move (a few ms); :func:`stable_dt`
+  caps any requested ``dt`` at ``0.5 / max |grad|`` so sharper inputs stay stable too. No
+  clamping, narrow band or speed normalisation was necessary.
+* Stopping is a convergence test, not a fixed count: the mean ``|u - v|`` over the pixels where
+  the smoothed inputs differ falls below ``tolerance``, or stops decreasing (relative decrease
+  below ``min_decrease`` in one step), or ``max_iterations`` is reached.
+* Only the bounding box of the differing pixels, plus the smoothing support, is evolved.
+* Pixels where the two input maps agree keep their common value (``keep_agreement``), so the
+  blended shadow lies between the intersection and the union of the two shadows, as a moving
+  convex shadow does. On the analytic discs and ellipses of the tests this changes no pixel;
+  it keeps thin features both maps share (a 1 px shadow line), which the re-quantised
+  pre-smoothing would otherwise erase near a moving boundary.
+
+Known failure (paper section 7.1): a shadow moving by more than about half its width shrinks in
+the blend, and shadows that do not overlap at all blend to nothing (each front sees only the
+other map's *lit* region and retreats). It is intrinsic to the equations, not to the
+discretisation: fronts move along their normals and meet where the distances to both boundaries
+are equal, so two discs of radius ``r`` whose centres are ``d`` apart blend to the ellipse
+``|p - c_i| + |p - c_j| = 2 r`` (semi-axes ``r`` and ``sqrt(r^2 - d^2 / 4)``, area share
+``sqrt(1 - (d / 2r)^2)``: 0.92 at 0.4 widths, 0.80 at 0.6, 0 at 1.0; measured IoU with it
+>= 0.95). :func:`blend_shadow_maps` detects this per connected
+shadow component and reports it in :class:`BlendInfo` (``vanished``, ``warning``) instead of
+hiding it; :func:`overlap_ratio` is the cheap pre-check.
+
+Why hand-written: no maintained Python library implements Whitaker's level-set image blending
+(scikit-image's level sets are segmentation (Chan-Vese, morphological snakes), not two coupled
+evolving images); the scheme is a few lines of numba.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numba import njit
+from scipy import ndimage
+
+DEFAULT_DT = 0.5
+DEFAULT_TOLERANCE = 1e-3
+DEFAULT_MAX_ITERATIONS = 2000
+DEFAULT_MIN_DECREASE = 1e-5
+#: Largest ``dt * max |grad u|`` allowed (:func:`stable_dt`).
+STABILITY_LIMIT = 0.5
+#: A shadow component "vanished" when its blended area is below this share of the mean of its
+#: two input areas (the area a plain morph would have).
+DEFAULT_SHRINK_LIMIT = 0.5
+#: Components whose mean input area is smaller than this (pixels) are not reported (noise).
+DEFAULT_MIN_COMPONENT_AREA = 8
+
+
+@dataclass
+class BlendInfo:
+    """Diagnostics of one :func:`blend_shadow_maps` call.
+
+    Attributes
+    ----------
+    iterations : time steps taken (0 when the inputs agree everywhere after smoothing).
+    dt : the time step used (the requested one, capped by :func:`stable_dt`).
+    mean_difference : final mean ``|u - v|`` over the evolved (initially differing) pixels.
+    converged : ``mean_difference < tolerance``.
+    stalled : stopped because ``mean |u - v|`` stopped decreasing (before reaching tolerance).
+    vanished : some shadow component shrank below ``shrink_limit`` of its expected area (paper
+        section 7.1: too little overlap between the two shadows).
+    warning : human-readable description of the vanished components, or None.
+    area_i, area_j, area_blend : shadow areas (pixels, ``~lit``) of the inputs and the blend.
+    overlap : :func:`overlap_ratio` of the two shadow maps.
+    box : ``(top, bottom, left, right)`` of the evolved window (empty when nothing evolved).
+    components : per reported shadow component ``(area_i, area_j, area_blend)``.
+    """
+
+    iterations: int = 0
+    dt: float = DEFAULT_DT
+    mean_difference: float = 0.0
+    converged: bool = True
+    stalled: bool = False
+    vanished: bool = False
+    warning: str | None = None
+    area_i: int = 0
+    area_j: int = 0
+    area_blend: int = 0
+    overlap: float = 1.0
+    box: tuple[int, int, int, int] = (0, 0, 0, 0)
+    components: list[tuple[int, int, int]] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------
+# The evolution (numba)
+# --------------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def _gradient_norm(a, r, c):  # pragma: no cover - numba
+    """``|grad a|`` at ``(r, c)`` by central differences, replicated border (Neumann)."""
+    h, w = a.shape
+    gx = 0.5 * (a[r, min(c + 1, w - 1)] - a[r, max(c - 1, 0)])
+    gy = 0.5 * (a[min(r + 1, h - 1), c] - a[max(r - 1, 0), c])
+    return np.sqrt(gx * gx + gy * gy)
+
+
+@njit(cache=True)
+def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease):  # pragma: no cover
+    """Explicit Euler steps of ``u_t = |grad u| (v - u)``, ``v_t = |grad v| (u - v)`` (central
+    differences) until ``mean |u - v|`` over ``active`` pixels is below ``tolerance`` or stops
+    decreasing. Both images are updated from the same old values (symmetric). Returns the
+    evolved ``u``, ``v``, the number of steps and the per-step history of ``mean |u - v|``
+    (entry 0 = initial)."""
+    h, w = u.shape
+    n_active = 0
+    for r in range(h):
+        for c in range(w):
+            if active[r, c]:
+                n_active += 1
+    history = np.zeros(max_iterations + 1, dtype=np.float64)
+    total = 0.0
+    for r in range(h):
+        for c in range(w):
+            if active[r, c]:
+                total += abs(u[r, c] - v[r, c])
+    history[0] = total / max(n_active, 1)
+    if history[0] < tolerance:
+        return u, v, 0, history[:1]
+    u_new = u.copy()
+    v_new = v.copy()
+    steps = 0
+    for it in range(max_iterations):
+        total = 0.0
+        for r in range(h):
+            for c in range(w):
+                d = v[r, c] - u[r, c]
+                if d != 0.0:
+                    u_new[r, c] = u[r, c] + dt * _gradient_norm(u, r, c) * d
+                    v_new[r, c] = v[r, c] - dt * _gradient_norm(v, r, c) * d
+                else:
+                    u_new[r, c] = u[r, c]
+                    v_new[r, c] = v[r, c]
+                if active[r, c]:
+                    total += abs(u_new[r, c] - v_new[r, c])
+        u, u_new = u_new, u
+        v, v_new = v_new, v
+        steps = it + 1
+        history[steps] = total / max(n_active, 1)
+        if history[steps] < tolerance:
+            break
+        if history[steps] > history[steps - 1] * (1.0 - min_decrease):
+            break
+    return u, v, steps, history[:steps + 1]
+
+
+def max_gradient(a: np.ndarray) -> float:
+    """Largest central-difference gradient norm ``|grad a|`` of an image (0 for a constant)."""
+    a = np.asarray(a, dtype=np.float32)
+    gx = np.zeros_like(a)
+    gy = np.zeros_like(a)
+    gx[:, 1:-1] = 0.5 * (a[:, 2:] - a[:, :-2])
+    gy[1:-1] = 0.5 * (a[2:] - a[:-2])
+    return float(np.sqrt(gx * gx + gy * gy).max()) if a.size else 0.0
+
+
+def stable_dt(u: np.ndarray, v: np.ndarray, dt: float = DEFAULT_DT,
+              limit: float = STABILITY_LIMIT) -> float:
+    """``dt`` capped so that ``dt * max |grad| <= limit`` over both images.
+
+    Measured (``tests/test_levelset.py``, discs moving 9 px): the central-difference scheme
+    stayed bounded and monotone for ``dt * max|grad u| <= 0.54`` at every pre-smoothing
+    sigma in {0, 0.5, 1, 2}, and blew up first at products between 0.72 and 1.15; the cap at
+    0.5 keeps every tested case in the stable range. For sigma = 1 (``max |grad| = 0.36``) it
+    allows ``dt <= 1.38``, so the default ``dt = 0.5`` is unaffected.
+    """
+    g = max(max_gradient(u), max_gradient(v))
+    return float(dt) if g <= 0 else float(min(dt, limit / g))
+
+
+def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = DEFAULT_DT,
+           tolerance: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
+           min_decrease: float = DEFAULT_MIN_DECREASE,
+           active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Whitaker's coupled level-set evolution with central differences (paper section 5.2).
+
+    Parameters
+    ----------
+    u0, v0 : (H, W) float images in [0, 1] (smoothed masks).
+    dt : explicit time step (default 0.5; see the module docstring for stability).
+    tolerance : stop when the mean ``|u - v|`` over ``active`` is below it (default 1e-3).
+    max_iterations : hard limit on the number of steps (default 2000).
+    min_decrease : stop when the mean ``|u - v|`` decreases by less than this relative amount
+        in one step (it stopped decreasing; default 1e-5).
+    active : (H, W) bool pixels over which the mean is taken; default where ``u0 != v0``.
+
+    Returns
+    -------
+    u, v : (H, W) float32 evolved images.
+    history : (steps + 1,) float64 mean ``|u - v|`` before each step and after the last.
+    """
+    u = np.ascontiguousarray(u0, dtype=np.float32).copy()
+    v = np.ascontiguousarray(v0, dtype=np.float32).copy()
+    if active is None:
+        active = u != v
+    dt = stable_dt(u, v, dt)
+    u, v, _, history = _evolve(u, v, np.ascontiguousarray(active), np.float32(dt),
+                               float(tolerance), int(max_iterations), float(min_decrease))
+    return u, v, history
+
+
+# --------------------------------------------------------------------------------------------
+# Blending of two shadow maps
+# --------------------------------------------------------------------------------------------
+
+def smooth_mask(mask: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """Gaussian smoothing (kernel radius ``ceil(4 sigma)``, replicated border) of a bool mask,
+    float32 in [0, 1]; ``sigma <= 0`` returns the mask as float32."""
+    m = np.ascontiguousarray(mask, dtype=np.float32)
+    if sigma <= 0:
+        return m.copy()
+    k = 2 * int(np.ceil(4 * sigma)) + 1
+    return cv2.GaussianBlur(m, (k, k), sigma, borderType=cv2.BORDER_REPLICATE)
+
+
+def overlap_ratio(shadow_i: np.ndarray, shadow_j: np.ndarray) -> float:
+    """``|S_i & S_j| / min(|S_i|, |S_j|)`` of two bool *shadow* masks (True = shadow).
+
+    1 when the smaller shadow lies inside the other, 0 when they do not overlap (the level-set
+    blend then yields no shadow at all, paper section 7.1). 1 when either mask is empty.
+    """
+    a = int(np.count_nonzero(shadow_i))
+    b = int(np.count_nonzero(shadow_j))
+    if min(a, b) == 0:
+        return 1.0
+    return int(np.count_nonzero(shadow_i & shadow_j)) / min(a, b)
+
+
+def _difference_box(lit_i: np.ndarray, lit_j: np.ndarray, margin: int):
+    """Bounding box ``(top, bottom, left, right)`` of ``lit_i != lit_j`` grown by ``margin``
+    and clipped to the image, or None when the masks are equal."""
+    rows = np.flatnonzero(np.any(lit_i != lit_j, axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(np.any(lit_i[rows[0]:rows[-1] + 1] != lit_j[rows[0]:rows[-1] + 1],
+                                 axis=0))
+    h, w = lit_i.shape
+    return (int(max(rows[0] - margin, 0)), int(min(rows[-1] + 1 + margin, h)),
+            int(max(cols[0] - margin, 0)), int(min(cols[-1] + 1 + margin, w)))
+
+
+def shadow_components(shadow_i: np.ndarray, shadow_j: np.ndarray, shadow_blend: np.ndarray,
+                      min_area: int = DEFAULT_MIN_COMPONENT_AREA
+                      ) -> list[tuple[int, int, int]]:
+    """Per 8-connected component of ``shadow_i | shadow_j`` (the union), the shadow areas
+    ``(area_i, area_j, area_blend)`` inside it; components with a mean input area below
+    ``min_area`` pixels are left out."""
+    labels, n = ndimage.label(shadow_i | shadow_j, structure=np.ones((3, 3), bool))
+    if n == 0:
+        return []
+    idx = labels.ravel()
+    counts = [np.bincount(idx, weights=s.ravel(), minlength=n + 1)[1:]
+              for s in (shadow_i, shadow_j, shadow_blend)]
+    out = []
+    for a, b, c in zip(*counts):
+        if 0.5 * (a + b) >= min_area:
+            out.append((int(a), int(b), int(c)))
+    return out
+
+
+def _vanished(components, shrink_limit: float) -> list[tuple[int, int, int]]:
+    """Components whose blended area is below ``shrink_limit`` of their mean input area."""
+    return [(a, b, c) for a, b, c in components if c < shrink_limit * 0.5 * (a + b)]
+
+
+def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray, presmooth_sigma: float = 1.0,
+                      dt: float = DEFAULT_DT, tolerance: float = DEFAULT_TOLERANCE,
+                      max_iterations: int = DEFAULT_MAX_ITERATIONS,
+                      min_decrease: float = DEFAULT_MIN_DECREASE,
+                      shrink_limit: float = DEFAULT_SHRINK_LIMIT,
+                      min_component_area: int = DEFAULT_MIN_COMPONENT_AREA,
+                      keep_agreement: bool = True, return_info: bool = False):
+    """The shadow map half way between two neighbouring light directions (paper section 5.2).
+
+    Smooths both binary lit masks (``u(0) = G * S_i``, ``v(0) = G * S_j``), evolves them towards
+    each other by Whitaker's level-set blending with central differences (:func:`evolve`) until
+    they meet, and re-quantises the meeting image ``(u + v) / 2`` at 0.5. Only the bounding box
+    of ``lit_i != lit_j`` (plus the smoothing support) is evolved; wherever the two inputs
+    agree the output is their common value (``keep_agreement``). Exactly symmetric:
+    ``blend(i, j) == blend(j, i)``.
+
+    Parameters
+    ----------
+    lit_i, lit_j : (H, W) bool lit masks ``S`` (True = lit, False = shadow).
+    presmooth_sigma : Gaussian sigma in pixels of the initial smoothing (default 1.0; the
+        evolution needs a non-zero gradient across the mask edges).
+    dt : explicit time step (default 0.5; stable up to at least 2, see the module docstring).
+    tolerance : convergence threshold on the mean ``|u - v|`` (default 1e-3).
+    max_iterations : hard limit on the time steps (default 2000).
+    min_decrease : relative decrease per step below which the evolution is considered to have
+        stopped decreasing (default 1e-5).
+    shrink_limit : a shadow component whose blended area is below this share of the mean of its
+        input areas is reported as vanished (default 0.5).
+    min_component_area : smaller shadow components (mean input area, pixels) are not reported.
+    keep_agreement : where ``lit_i == lit_j`` keep that value (default True); False takes the
+        re-quantised meeting image wherever the smoothed inputs differ.
+    return_info : also return a :class:`BlendInfo`.
+
+    Returns
+    -------
+    (H, W) bool lit mask at the half-way direction, and the :class:`BlendInfo` when
+    ``return_info``.
+    """
+    lit_i = np.asarray(lit_i, dtype=bool)
+    lit_j = np.asarray(lit_j, dtype=bool)
+    if lit_i.shape != lit_j.shape or lit_i.ndim != 2:
+        raise ValueError(f"need two (H, W) masks of one shape, got {lit_i.shape} and "
+                         f"{lit_j.shape}")
+    out = lit_i.copy()
+    info = BlendInfo()
+    radius = int(np.ceil(4 * presmooth_sigma)) if presmooth_sigma > 0 else 0
+    box = _difference_box(lit_i, lit_j, 2 * radius + 2)
+    if box is not None:
+        t, b, l, r = box
+        u0 = smooth_mask(lit_i[t:b, l:r], presmooth_sigma)
+        v0 = smooth_mask(lit_j[t:b, l:r], presmooth_sigma)
+        active = u0 != v0
+        info.dt = stable_dt(u0, v0, dt)
+        u, v, history = evolve(u0, v0, info.dt, tolerance, max_iterations, min_decrease,
+                               active)
+        blend = 0.5 * (u + v) >= 0.5
+        window = out[t:b, l:r]
+        if keep_agreement:
+            differ = lit_i[t:b, l:r] != lit_j[t:b, l:r]
+        else:
+            differ = active
+        window[differ] = blend[differ]
+        info.iterations = len(history) - 1
+        info.mean_difference = float(history[-1])
+        info.converged = bool(history[-1] < tolerance)
+        info.stalled = (not info.converged) and info.iterations < max_iterations
+        info.box = box
+    if return_info:
+        shadow_i, shadow_j, shadow_k = ~lit_i, ~lit_j, ~out
+        info.area_i = int(np.count_nonzero(shadow_i))
+        info.area_j = int(np.count_nonzero(shadow_j))
+        info.area_blend = int(np.count_nonzero(shadow_k))
+        info.overlap = overlap_ratio(shadow_i, shadow_j)
+        if box is not None:
+            info.components = shadow_components(shadow_i, shadow_j, shadow_k,
+                                                min_component_area)
+            lost = _vanished(info.components, shrink_limit)
+            if lost:
+                info.vanished = True
+                info.warning = (
+                    f"{len(lost)} shadow component(s) shrank below {shrink_limit:.0%} of their "
+                    "expected area in the level-set blend (the shadows move too far between the "
+                    "two light directions; paper section 7.1): (area_i, area_j, area_blend) = "
+                    + ", ".join(str(x) for x in lost))
+        return out, info
+    return out
