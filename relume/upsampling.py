@@ -1,0 +1,280 @@
+"""Upsampling of the shadow and highlight maps over the light mesh (paper section 5).
+
+The driver of section 5: ``levels`` rounds of "insert the midpoint of every edge of the light
+mesh, compute its shadow map ``S`` by level-set blending (:mod:`relume.levelset`) and its
+highlight layer ``H`` by optical flow (:mod:`relume.flow`) from the two ends of the edge, then
+re-triangulate". Later rounds use synthesised maps exactly like measured ones (METHOD.md).
+
+The result, :class:`UpsampledMaps`, holds for every direction of the upsampled set its shadow
+map (bit-packed, 1 bit a pixel) and its highlight layer (sparse: highlight layers are mostly
+black), and the triangle of MEASURED directions that contains it with its barycentric weights
+(what the synthesis of section 6 interpolates from).
+
+Edges are independent within a level, so they run in a pool of worker processes (forked, so the
+maps of the level are shared, not copied); each edge's result depends only on its two ends,
+so the result does not depend on the number of workers. Edges whose shadow blending lost a
+shadow (paper section 7.1: too little overlap between the two shadows) are reported in
+``UpsampledMaps.reports``, never hidden.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+
+from relume.segmentation import pack_shadow_maps, unpack_shadow_maps
+from relume.sphere import barycentric_weights, edges, normalize, triangulate
+
+
+# ---------------------------------------------------------------------------------------------
+# Compact storage
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class SparseLayers:
+    """A stack of mostly-black images stored as (flat pixel index, value) pairs per image.
+
+    Parameters
+    ----------
+    shape : (H, W, C) of every image.
+    """
+
+    shape: tuple[int, int, int]
+    indices: list[np.ndarray] = field(default_factory=list)
+    values: list[np.ndarray] = field(default_factory=list)
+
+    def append(self, image: np.ndarray) -> None:
+        """Add one image (H, W, C); only its pixels with any non-zero channel are kept."""
+        flat = np.asarray(image, dtype=np.float32).reshape(-1, self.shape[2])
+        nonzero = np.flatnonzero(np.any(flat != 0, axis=1)).astype(np.int32)
+        self.indices.append(nonzero)
+        self.values.append(flat[nonzero].copy())
+
+    def extend(self, images: Iterable[np.ndarray]) -> None:
+        """Add several images."""
+        for image in images:
+            self.append(image)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        """Image ``i`` as a dense (H, W, C) float32 array."""
+        out = np.zeros((self.shape[0] * self.shape[1], self.shape[2]), dtype=np.float32)
+        out[self.indices[i]] = self.values[i]
+        return out.reshape(self.shape)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the stored pixels."""
+        return sum(a.nbytes + b.nbytes for a, b in zip(self.indices, self.values))
+
+
+@dataclass
+class EdgeReport:
+    """An edge whose maps could not be interpolated faithfully (paper section 7.1)."""
+
+    level: int
+    ends: tuple[int, int]
+    direction: int
+    message: str
+
+
+@dataclass
+class UpsampledMaps:
+    """Shadow maps and highlight layers for every direction of the upsampled light set.
+
+    Attributes
+    ----------
+    directions : (m, 3) unit vectors: the n measured ones first, then the synthesised ones.
+    level : (m,) int, 0 for measured directions, else the subdivision round that made it.
+    parents : (m, 2) int, the ends of the edge a synthesised direction is the midpoint of
+        (-1 for measured ones).
+    lit_packed : (m, ceil(H*W/8)) uint8, bit-packed shadow maps (1 = lit).
+    highlight : SparseLayers of the m highlight layers.
+    image_shape : (H, W, C).
+    triangle : (m, 3) int, the measured directions of the triangle containing each direction.
+    weights : (m, 3) float, its barycentric weights (corners below 1e-6 have weight 0).
+    reports : the edges whose shadows vanished or shrank in the blend.
+    """
+
+    directions: np.ndarray
+    level: np.ndarray
+    parents: np.ndarray
+    lit_packed: np.ndarray
+    highlight: SparseLayers
+    image_shape: tuple[int, int, int]
+    triangle: np.ndarray
+    weights: np.ndarray
+    reports: list[EdgeReport]
+
+    @property
+    def n_measured(self) -> int:
+        """Number of measured directions (they come first)."""
+        return int(np.count_nonzero(self.level == 0))
+
+    def lit(self, i: int) -> np.ndarray:
+        """Shadow map ``i`` as an (H, W) bool array (True = lit)."""
+        h, w = self.image_shape[:2]
+        return unpack_shadow_maps(self.lit_packed[i:i + 1], (1, h, w))[0]
+
+    def lit_all(self, indices=None) -> np.ndarray:
+        """Shadow maps of ``indices`` (default all) as (k, H, W) bool."""
+        h, w = self.image_shape[:2]
+        packed = self.lit_packed if indices is None else self.lit_packed[np.asarray(indices)]
+        return unpack_shadow_maps(packed, (len(packed), h, w))
+
+
+# ---------------------------------------------------------------------------------------------
+# One edge
+# ---------------------------------------------------------------------------------------------
+
+def midpoint_maps(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,
+                  highlight_b: np.ndarray, flow_params=None, levelset_params: dict | None = None):
+    """Shadow map and highlight layer at the midpoint of one edge (paper 5.1 and 5.2).
+
+    Returns ``(lit_k (H, W) bool, highlight_k (H, W, C) float32, info)`` where ``info`` is the
+    level-set :class:`~relume.levelset.BlendInfo`.
+    """
+    from relume.flow import interpolate_highlights
+    from relume.levelset import blend_shadow_maps
+
+    lit_k, info = blend_shadow_maps(lit_a, lit_b, return_info=True, **(levelset_params or {}))
+    highlight_k = interpolate_highlights(highlight_a, highlight_b, flow_params)
+    return lit_k, highlight_k.astype(np.float32), info
+
+
+_LEVEL: dict = {}
+
+
+def _edge_task(edge: tuple[int, int]):
+    """One edge of the current level, in a worker (maps shared through fork)."""
+    a, b = edge
+    maps = _LEVEL["maps"]
+    lit_k, highlight_k, info = midpoint_maps(maps.lit(a), maps.lit(b), maps.highlight[a],
+                                             maps.highlight[b], _LEVEL["flow"], _LEVEL["levelset"])
+    packed, _ = pack_shadow_maps(lit_k[None])
+    flat = highlight_k.reshape(-1, highlight_k.shape[-1])
+    nonzero = np.flatnonzero(np.any(flat != 0, axis=1)).astype(np.int32)
+    warning = info.warning if info.vanished else None
+    return packed[0], nonzero, flat[nonzero].copy(), warning
+
+
+def _run_edges(pairs: list[tuple[int, int]], workers: int, bar):
+    if workers <= 1:
+        for pair in pairs:
+            yield _edge_task(pair)
+            bar.update()
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        for result in pool.map(_edge_task, pairs, chunksize=16):
+            yield result
+            bar.update()
+
+
+# ---------------------------------------------------------------------------------------------
+# The subdivision driver
+# ---------------------------------------------------------------------------------------------
+
+def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray, levels: int = 2,
+                  full_sphere: bool = False, flow_params=None, levelset_params: dict | None = None,
+                  workers: int = 1, progress: bool = False, only_edges=None) -> UpsampledMaps:
+    """Subdivide the light mesh ``levels`` times, synthesising the maps of every midpoint.
+
+    Paper section 5 with METHOD.md: each level inserts the normalised midpoint of every edge of
+    the current triangulation (measured and earlier synthesised directions alike), computes its
+    shadow map by level-set blending and its highlight layer by optical flow between the two ends,
+    and re-triangulates. Two levels take ~230 directions to ~3500.
+
+    Parameters
+    ----------
+    directions : (n, 3) measured light directions.
+    lit : (n, H, W) bool shadow maps ``S`` (True = lit).
+    highlight : (n, H, W, C) highlight layers ``H``.
+    levels : subdivision rounds (the paper's 2).
+    full_sphere : triangulate as a light stage (no virtual pole).
+    flow_params : :class:`relume.flow.FlowParameters` (defaults when None).
+    levelset_params : keyword arguments of :func:`relume.levelset.blend_shadow_maps`.
+    workers : processes over the edges of a level.
+    progress : show a progress bar per level.
+    only_edges : optional function ``(level, edges (e, 2), directions) -> bool mask`` choosing
+        which edges to subdivide (for synthesising only what a rendering needs); default all.
+    """
+    n, h, w = lit.shape
+    layers = SparseLayers(tuple(highlight.shape[1:]))
+    layers.extend(highlight)
+    packed, _ = pack_shadow_maps(lit)
+    maps = UpsampledMaps(
+        directions=normalize(np.asarray(directions, dtype=np.float64)), level=np.zeros(n, int),
+        parents=-np.ones((n, 2), int), lit_packed=packed, highlight=layers,
+        image_shape=tuple(highlight.shape[1:]), triangle=np.zeros((0, 3), int),
+        weights=np.zeros((0, 3)), reports=[])
+    for level in range(1, levels + 1):
+        _subdivide_once(maps, level, full_sphere, flow_params, levelset_params, workers, progress,
+                        only_edges)
+    measured = triangulate(maps.directions[:n], full_sphere=full_sphere)
+    maps.triangle, maps.weights = barycentric_weights(measured, maps.directions)
+    return maps
+
+
+def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_params,
+                    levelset_params, workers: int, progress: bool, only_edges) -> None:
+    from tqdm import tqdm
+
+    tri = triangulate(maps.directions, full_sphere=full_sphere)
+    pairs = edges(tri)
+    if only_edges is not None:
+        pairs = pairs[np.asarray(only_edges(level, pairs, maps.directions), dtype=bool)]
+    start = len(maps.directions)
+    midpoints = normalize(maps.directions[pairs[:, 0]] + maps.directions[pairs[:, 1]])
+    _LEVEL.update(maps=maps, flow=flow_params, levelset=levelset_params)
+    bar = tqdm(total=len(pairs), desc=f"level {level} edges", unit="edge", leave=False,
+               disable=None if progress else True)
+    new_packed = []
+    try:
+        for k, (packed, index, values, warning) in enumerate(_run_edges([tuple(p) for p in pairs],
+                                                                       workers, bar)):
+            new_packed.append(packed)
+            maps.highlight.indices.append(index)
+            maps.highlight.values.append(values)
+            if warning:
+                maps.reports.append(EdgeReport(level, (int(pairs[k, 0]), int(pairs[k, 1])),
+                                               start + k, warning))
+    finally:
+        bar.close()
+        _LEVEL.clear()
+    if new_packed:
+        maps.lit_packed = np.concatenate([maps.lit_packed, np.stack(new_packed)])
+    maps.directions = np.concatenate([maps.directions, midpoints])
+    maps.level = np.concatenate([maps.level, np.full(len(pairs), level)])
+    maps.parents = np.concatenate([maps.parents, pairs.astype(int)])
+
+
+def edge_strip(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,
+               highlight_b: np.ndarray, levels: int = 3, flow_params=None):
+    """Maps along one edge by recursive midpoints: ``2**levels + 1`` samples from ``a`` to
+    ``b`` (t = 0, 1/2**levels, ..., 1), each inner one the midpoint of its two neighbours at
+    the level that made it, exactly as the subdivision makes them.
+
+    Returns ``(t (k,), lit (k, H, W) bool, highlight (k, H, W, C), warnings list)``.
+    """
+    count = 2 ** levels + 1
+    lit = [None] * count
+    high = [None] * count
+    lit[0], lit[-1], high[0], high[-1] = lit_a, lit_b, highlight_a, highlight_b
+    warnings = []
+    step = count - 1
+    while step > 1:
+        for left in range(0, count - 1, step):
+            mid, right = left + step // 2, left + step
+            lit[mid], high[mid], info = midpoint_maps(lit[left], lit[right], high[left], high[right],
+                                                      flow_params)
+            if info.vanished:
+                warnings.append(f"t={mid / (count - 1):.3f}: {info.warning}")
+        step //= 2
+    return np.linspace(0, 1, count), np.stack(lit), np.stack(high), warnings

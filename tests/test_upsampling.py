@@ -1,0 +1,95 @@
+"""The subdivision driver of paper section 5: counts, maps for every direction, reports."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relume.synthetic import default_scene, dome_directions, render
+from relume.upsampling import SparseLayers, edge_strip, upsample_maps
+
+
+def test_sparse_layers_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    images = np.where(rng.random((3, 5, 4, 3)) > 0.8, rng.random((3, 5, 4, 3)), 0).astype(np.float32)
+    layers = SparseLayers((5, 4, 3))
+    layers.extend(images)
+    assert len(layers) == 3
+    for i in range(3):
+        np.testing.assert_array_equal(layers[i], images[i])
+    assert layers.nbytes < images.nbytes
+
+
+def test_two_levels_take_230_directions_to_about_3500_and_every_one_has_maps() -> None:
+    directions = dome_directions(230)
+    lit = np.ones((230, 12, 16), bool)
+    lit[:, 4:8, 5:9] = directions[:, None, None, 0] > 0  # a patch shadowed for lights from -x
+    highlight = np.zeros((230, 12, 16, 3), np.float32)
+    maps = upsample_maps(directions, lit, highlight, levels=2)
+    one = int(np.count_nonzero(maps.level <= 1))
+    assert 850 <= one <= 950 and 3400 <= len(maps.directions) <= 3700
+    assert maps.lit_packed.shape[0] == len(maps.directions) == len(maps.highlight)
+    # later levels subdivide edges that end at synthesised directions, like measured ones
+    second = maps.parents[maps.level == 2]
+    assert np.any(maps.level[second] == 1)
+    # every direction knows its triangle of measured directions
+    assert maps.triangle.max() < 230
+    np.testing.assert_allclose(maps.weights.sum(axis=1), 1.0, atol=1e-9)
+    on_self = np.where(maps.triangle[:230] == np.arange(230)[:, None], maps.weights[:230], 0).sum(axis=1)
+    np.testing.assert_allclose(on_self, 1.0)
+    # a direction from +x keeps the patch lit, one from -x keeps it shadowed
+    lit_all = maps.lit_all()
+    from_plus_x = maps.directions[:, 0] > 0.2
+    assert lit_all[from_plus_x][:, 5, 6].all() and not lit_all[maps.directions[:, 0] < -0.2][:, 5, 6].any()
+
+
+@pytest.fixture(scope="module")
+def scene_maps():
+    scene = default_scene(width=64, height=48)
+    directions = dome_directions(40)
+    truth = render(scene, directions)
+    return scene, directions, truth
+
+
+def test_result_does_not_depend_on_the_number_of_workers(scene_maps) -> None:
+    _, directions, truth = scene_maps
+    one = upsample_maps(directions, truth.lit, truth.specular, levels=1, workers=1)
+    two = upsample_maps(directions, truth.lit, truth.specular, levels=1, workers=2)
+    np.testing.assert_array_equal(one.lit_packed, two.lit_packed)
+    for i in range(len(one.highlight)):
+        np.testing.assert_array_equal(one.highlight[i], two.highlight[i])
+
+
+def test_synthesised_maps_track_the_truth_at_midpoints(scene_maps) -> None:
+    scene, directions, truth = scene_maps
+    maps = upsample_maps(directions, truth.lit, truth.specular, levels=1)
+    new = np.flatnonzero(maps.level == 1)
+    true_mid = render(scene, maps.directions[new]).lit
+    synthesised = maps.lit_all(new)
+    agreement = np.mean(synthesised == true_mid)
+    parents = maps.parents[new]
+    both = np.mean((truth.lit[parents[:, 0]] & truth.lit[parents[:, 1]]) == true_mid)
+    either = np.mean((truth.lit[parents[:, 0]] | truth.lit[parents[:, 1]]) == true_mid)
+    # measured at 64x48: level set 0.965 (0.989 off the penumbra), cross-fades 0.913 / 0.931
+    assert agreement > 0.95 and agreement > max(both, either) + 0.02
+
+
+def test_edges_whose_shadow_vanishes_are_reported() -> None:
+    azimuth = np.radians(np.arange(6) * 60.0)
+    ring = np.stack([0.6 * np.cos(azimuth), 0.6 * np.sin(azimuth), np.full(6, 0.8)], axis=1)
+    directions = np.vstack([ring, [[0.0, 0.0, 1.0]]])
+    lit = np.ones((7, 40, 40), bool)
+    lit[0, 18:24, 4:10] = False   # the shadow jumps 26 px between lights 0 and 1: no overlap
+    lit[1, 18:24, 30:36] = False
+    maps = upsample_maps(directions, lit, np.zeros((7, 40, 40, 1), np.float32), levels=1)
+    ends = {tuple(sorted(r.ends)) for r in maps.reports}
+    assert (0, 1) in ends
+    assert all(r.message and r.level == 1 for r in maps.reports)
+
+
+def test_edge_strip_has_all_recursive_midpoints(scene_maps) -> None:
+    _, _, truth = scene_maps
+    t, lit, high, _ = edge_strip(truth.lit[0], truth.lit[1], truth.specular[0], truth.specular[1], levels=3)
+    assert len(t) == 9 and lit.shape[0] == 9 and high.shape[0] == 9
+    np.testing.assert_array_equal(lit[0], truth.lit[0])
+    np.testing.assert_array_equal(high[-1], truth.specular[1])
