@@ -270,8 +270,13 @@ def evaluate(capture, test_capture, holdout, methods, is_path, json_path, figure
               help="Configuration JSON (f_highlight, f_lit, ...); defaults are the paper's.")
 @click.option("--workers", type=int, default=None, help="Processes for hole filling (default: all cores).")
 @click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
+@click.option("--strip", default=None, metavar="I,J",
+              help="Also write OUTPUT/strip.png: synthesised S and H maps along the edge between "
+                   "lights I and J (1-based, as in the light file).")
+@click.option("--strip-levels", type=int, default=3, show_default=True,
+              help="Recursive midpoint levels along the strip (2**L + 1 maps).")
 @handle_errors
-def segment(capture, output, config_file, workers, overwrite, **load_kw):
+def segment(capture, output, config_file, workers, overwrite, strip, strip_levels, **load_kw):
     """Segment CAPTURE into highlights and shadows (paper section 4) and write the maps."""
     import os
     import time
@@ -288,9 +293,39 @@ def segment(capture, output, config_file, workers, overwrite, **load_kw):
     seg = segment_field(field, config, workers=workers or os.cpu_count() or 1, progress=True)
     click.echo(f"segmented {field.n} images in {time.perf_counter() - start:.1f} s", err=True)
     click.echo(describe(seg, field))
+    ends = parse_strip(strip, field.n) if strip else None
     write_segmentation(field, seg, output, config=config, overwrite=overwrite)
     click.echo(f"wrote {output}/ (reference.exr, highlight_mask/, shadow/, diffuse/, highlight/, "
                f"maps.zarr, montage.png)")
+    if ends is not None:
+        write_edge_strip(field, seg, ends, strip_levels, Path(output) / "strip.png")
+
+
+def parse_strip(text: str, n: int) -> tuple[int, int]:
+    """``"I,J"`` (1-based light numbers) to 0-based indices, checked."""
+    try:
+        i, j = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--strip {text!r} must be two light numbers I,J (e.g. --strip 3,7)") from None
+    if not (1 <= i <= n and 1 <= j <= n) or i == j:
+        raise ValueError(f"--strip {text!r}: light numbers must differ and lie in 1..{n}")
+    return i - 1, j - 1
+
+
+def write_edge_strip(field, seg, ends: tuple[int, int], levels: int, path: Path) -> None:
+    """Synthesise and draw the maps along one edge (paper section 5)."""
+    from relume.maps import write_strip
+    from relume.sphere import angle_between
+    from relume.upsampling import edge_strip
+
+    a, b = ends
+    t, lit, high, warnings_ = edge_strip(seg.lit[a], seg.lit[b], seg.highlight[a], seg.highlight[b],
+                                         levels=levels)
+    angle = float(np.degrees(angle_between(field.directions[a], field.directions[b])))
+    write_strip(path, t, lit, high, title=f"{field.names[a]} -> {field.names[b]} ({angle:.1f} deg apart)")
+    for text in warnings_:
+        click.echo(f"warning: strip {text}", err=True)
+    click.echo(f"wrote {path}")
 
 
 @main.command()

@@ -161,3 +161,39 @@ def describe(seg: Segmentation, field: ReflectanceField) -> str:
              format_ring_report(shadow_share_per_ring(seg.lit, field.directions))]
     return "\n".join(lines)
 
+
+
+def write_strip(path: Path, t: np.ndarray, lit: np.ndarray, highlight: np.ndarray,
+                title: str = "") -> None:
+    """A figure of synthesised maps along one edge: shadow maps above, highlight layers
+    (brightened 4x) below, one column per position ``t`` from one end (0) to the other (1);
+    the measured ends are framed in green."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from relume.color import to_srgb8
+    from relume.imageio import atomic_path
+
+    h, w = lit.shape[1:3]
+    fig, axes = plt.subplots(2, len(t), squeeze=False, figsize=(1.9 * len(t) * w / max(h, w) + 0.3,
+                                                               2 * 1.9 * h / max(h, w) + 0.8))
+    for k in range(len(t)):
+        axes[0, k].imshow(np.where(lit[k], 255, 0).astype(np.uint8), cmap="gray", vmin=0, vmax=255)
+        axes[1, k].imshow(to_srgb8(4 * highlight[k]))
+        axes[0, k].set_title(f"t = {t[k]:.3f}" + (" (measured)" if k in (0, len(t) - 1) else ""),
+                             fontsize=7)
+        for row in range(2):
+            ax = axes[row, k]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if k in (0, len(t) - 1):
+                for spine in ax.spines.values():
+                    spine.set_color("tab:green")
+                    spine.set_linewidth(2)
+    axes[0, 0].set_ylabel("shadow S", fontsize=8)
+    axes[1, 0].set_ylabel("highlight H x4", fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
