@@ -606,14 +606,21 @@ class atomic_directory:
             shutil.rmtree(self.tmp, ignore_errors=True)
             return
         os.chmod(self.tmp, 0o755)
-        if self.path.exists():
-            backup = self.path.with_name(f".{self.path.name}.replaced")
-            shutil.rmtree(backup, ignore_errors=True)
-            os.replace(self.path, backup)
-            os.replace(self.tmp, self.path)
-            shutil.rmtree(backup, ignore_errors=True)
-        else:
-            os.replace(self.tmp, self.path)
+        replace_directory(self.tmp, self.path)
+
+
+def replace_directory(source: Path, destination: Path) -> None:
+    """Move the folder ``source`` to ``destination``; an existing ``destination`` is first moved
+    aside and removed only once the new one is in place."""
+    source, destination = Path(source), Path(destination)
+    if not destination.exists():
+        os.replace(source, destination)
+        return
+    backup = destination.with_name(f".{destination.name}.replaced")
+    shutil.rmtree(backup, ignore_errors=True)
+    os.replace(destination, backup)
+    os.replace(source, destination)
+    shutil.rmtree(backup, ignore_errors=True)
 
 
 def convert(source: str | Path, destination: str | Path, format: str = "exr",

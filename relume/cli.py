@@ -329,6 +329,41 @@ def write_edge_strip(field, seg, ends: tuple[int, int], levels: int, path: Path)
 
 
 @main.command()
+@click.argument("capture", type=click.Path())
+@load_options
+@click.option("-o", "--output", required=True, type=click.Path(),
+              help="The dense capture to write (a folder, or a .zarr store with --format zarr).")
+@click.option("--levels", type=int, default=None, help="Subdivision rounds (default: config, 2).")
+@click.option("--no-priors", is_flag=True, help="Skip the image-based priors (section 6.2).")
+@click.option("--format", "fmt", type=click.Choice(["exr", "png16", "zarr"]), default="exr",
+              show_default=True)
+@click.option("--config", "config_file", type=click.Path(), default=None,
+              help="Configuration JSON; defaults are the paper's.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted run of the same inputs.")
+@click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
+@click.option("--workers", type=int, default=None, help="Processes (default: all cores).")
+@handle_errors
+def upsample(capture, output, levels, no_priors, fmt, config_file, resume, overwrite, workers,
+             **load_kw):
+    """Upsample CAPTURE to a dense reflectance field (paper sections 4-6)."""
+    import os
+
+    from relume.config import Config
+    from relume.pipeline import upsample as run
+
+    if Path(output).exists() and not overwrite:
+        raise CaptureError("output already exists", output, fix="choose a new path or pass --overwrite")
+    if levels is not None and not 0 <= levels <= 4:
+        raise ValueError(f"--levels {levels} must be between 0 and 4")
+    config = Config.from_file(config_file) if config_file else Config()
+    field = _load(capture, **load_kw)
+    run(field, output, config, levels=levels, priors=not no_priors, fmt=fmt, resume=resume,
+        overwrite=overwrite, workers=workers or os.cpu_count() or 1, progress=True,
+        echo=lambda line: click.echo(line, err=True))
+    click.echo(f"wrote {output}")
+
+
+@main.command()
 @click.option("-o", "--output", default="out/demo", show_default=True, type=click.Path())
 @click.option("--lights", default=120, show_default=True, help="Sparse training lights.")
 @click.option("--test-lights", default=30, show_default=True, help="Held-out lights.")

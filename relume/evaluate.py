@@ -16,7 +16,8 @@ An empty region is reported as ``null``. With ``path=True`` the test directions 
 in order and ``temporal_error`` is reported too.
 
 Methods are looked up in ``PREDICTORS``: a name -> function ``(train, test_directions) ->
-images``; later stages of the pipeline register theirs there.
+images`` (or ``(images, facts)``, whose facts join the method's results, e.g. the share of
+pixels the superresolution method extrapolated or regularised).
 """
 
 from __future__ import annotations
@@ -51,7 +52,19 @@ def predict_classic(method: str) -> Predictor:
     return predict
 
 
+def predict_superres(priors: bool) -> Predictor:
+    """The superresolution field (paper sections 4-6), with or without image-based priors."""
+    def predict(train: ReflectanceField, directions: np.ndarray):
+        from relume.pipeline import predict_superres as run
+
+        return run(train, directions, priors=priors)
+    predict.__name__ = "predict_superres" + ("" if priors else "_nopriors")
+    return predict
+
+
 PREDICTORS: dict[str, Predictor] = {name: predict_classic(name) for name in CLASSIC_METHODS}
+PREDICTORS["superres"] = predict_superres(priors=True)
+PREDICTORS["superres-nopriors"] = predict_superres(priors=False)
 
 
 def parse_methods(text: str | list[str]) -> list[str]:
@@ -142,8 +155,12 @@ def evaluate(train: ReflectanceField, test: ReflectanceField, methods: list[str]
     for name in _iterate(methods, progress):
         start = time.perf_counter()
         predicted = PREDICTORS[name](train, test.directions)
+        extra = {}
+        if isinstance(predicted, tuple):  # (images, facts about the prediction)
+            predicted, extra = predicted
         seconds = time.perf_counter() - start
         results[name] = score_method(predicted, test, peak, highlights, shadow_edges, path)
+        results[name].update(extra)
         results[name]["seconds"] = seconds
         predictions[name] = predicted
     report = {
@@ -168,7 +185,9 @@ def _iterate(methods: list[str], progress: bool):
 TABLE_COLUMNS = (("psnr", "PSNR", "{:6.2f}"), ("ssim", "SSIM", "{:6.4f}"),
                  ("psnr_linear", "PSNR-lin", "{:8.2f}"), ("flip", "FLIP", "{:6.4f}"),
                  ("psnr_highlights", "PSNR-hl", "{:7.2f}"), ("psnr_shadow_edges", "PSNR-se", "{:7.2f}"),
-                 ("temporal_error", "temporal", "{:8.5f}"), ("seconds", "time s", "{:6.2f}"))
+                 ("temporal_error", "temporal", "{:8.5f}"),
+                 ("extrapolated_share", "extrap", "{:6.1%}"), ("regularised_share", "priors", "{:6.1%}"),
+                 ("seconds", "time s", "{:6.2f}"))
 
 
 def format_table(report: dict) -> str:

@@ -278,3 +278,47 @@ def edge_strip(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,
                 warnings.append(f"t={mid / (count - 1):.3f}: {info.warning}")
         step //= 2
     return np.linspace(0, 1, count), np.stack(lit), np.stack(high), warnings
+
+
+# ---------------------------------------------------------------------------------------------
+# On disk (for resuming a run)
+# ---------------------------------------------------------------------------------------------
+
+def save_upsampled(maps: UpsampledMaps, path) -> None:
+    """Write ``maps`` to one ``.npz`` file, atomically (highlight layers stay sparse)."""
+    import json
+
+    from relume.imageio import atomic_path
+
+    offsets = np.cumsum([0] + [len(i) for i in maps.highlight.indices])
+    reports = [{"level": r.level, "ends": list(r.ends), "direction": r.direction,
+                "message": r.message} for r in maps.reports]
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as handle:
+            np.savez(handle, directions=maps.directions, level=maps.level, parents=maps.parents,
+                     lit_packed=maps.lit_packed, image_shape=np.asarray(maps.image_shape),
+                     triangle=maps.triangle, weights=maps.weights, offsets=offsets,
+                     highlight_indices=_concat(maps.highlight.indices, np.int32, (0,)),
+                     highlight_values=_concat(maps.highlight.values, np.float32,
+                                              (0, maps.image_shape[2])),
+                     reports=np.asarray(json.dumps(reports)))
+
+
+def _concat(parts: list[np.ndarray], dtype, empty_shape) -> np.ndarray:
+    return np.concatenate(parts).astype(dtype) if parts else np.zeros(empty_shape, dtype)
+
+
+def load_upsampled(path) -> UpsampledMaps:
+    """Read maps written by :func:`save_upsampled`."""
+    import json
+
+    with np.load(path) as data:
+        shape = tuple(int(v) for v in data["image_shape"])
+        offsets = data["offsets"]
+        indices, values = data["highlight_indices"], data["highlight_values"]
+        layers = SparseLayers(shape, [indices[a:b] for a, b in zip(offsets[:-1], offsets[1:])],
+                              [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])])
+        reports = [EdgeReport(r["level"], tuple(r["ends"]), r["direction"], r["message"])
+                   for r in json.loads(str(data["reports"]))]
+        return UpsampledMaps(data["directions"], data["level"], data["parents"], data["lit_packed"],
+                             layers, shape, data["triangle"], data["weights"], reports)

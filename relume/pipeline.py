@@ -1,0 +1,466 @@
+"""``relume upsample``: the whole method as a product (paper sections 4-6).
+
+Stages, each finished one kept in a work folder beside the output so a killed run resumes:
+
+1. ``segmentation``: reference image, highlight layers by hole filling, shadow maps (section 4);
+2. ``maps``: subdivision of the light mesh with level-set shadow blending and optical-flow
+   highlight interpolation (section 5);
+3. ``synthesis``: every synthesised direction reconstructed from the shadow maps, regularised
+   with image-based priors, plus its highlight layer (section 6), streamed to disk one image
+   at a time (the dense field is never held in memory).
+
+The output is a capture in the formats the loader reads (default an RTI folder of EXR images
+plus ``dirs.lp``) holding the measured images and the synthesised ones (``sr_00001.exr``...),
+and ``field.json`` beside them: every direction marked measured or synthesised, the encoding,
+the configuration and the hashes of the inputs. Timings go to the log only, so a rerun with the
+same inputs and seed gives byte-identical files.
+
+Resume (``resume=True``): the work folder ``.OUT.relume-work`` records the hash of the inputs
+and of the configuration; a resumed run reuses the finished stages and the synthesised images
+already written, and refuses when either hash differs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field as dataclass_field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from relume.config import Config
+from relume.errors import CaptureError
+from relume.field import ReflectanceField
+
+STAGES = ("segmentation", "maps", "synthesis")
+FORMATS = {"exr": ".exr", "png16": ".png", "zarr": ".exr"}
+WORK_VERSION = 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Hashes and the work folder
+# ---------------------------------------------------------------------------------------------
+
+def field_hash(field: ReflectanceField) -> str:
+    """SHA-256 of what the method sees of a capture: the decoded images and the directions."""
+    digest = hashlib.sha256()
+    digest.update(np.ascontiguousarray(field.directions, dtype=np.float64).tobytes())
+    for image in field.images:
+        digest.update(np.ascontiguousarray(image, dtype=np.float32).tobytes())
+    return digest.hexdigest()
+
+
+def file_hashes(field: ReflectanceField) -> dict[str, str]:
+    """SHA-256 of the capture's source files (light file and images), where they exist."""
+    source = field.metadata.get("source")
+    if not source:
+        return {}
+    source = Path(source)
+    folder = source.parent if source.is_file() else source
+    out = {}
+    for name in ([source.name] if source.is_file() else []) + list(field.names):
+        path = folder / name
+        if path.is_file():
+            out[name] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
+
+
+def config_hash(config: Config, levels: int, priors: bool, fmt: str) -> str:
+    """SHA-256 of every setting that changes the output."""
+    settings = {"config": config.to_dict(), "levels": levels, "priors": priors, "format": fmt}
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass
+class WorkFolder:
+    """The folder beside the output where finished stages are kept until the run completes."""
+
+    path: Path
+    state: dict = dataclass_field(default_factory=dict)
+
+    @classmethod
+    def for_output(cls, output: Path) -> "WorkFolder":
+        return cls(output.parent / f".{output.name}.relume-work")
+
+    def open(self, inputs: str, settings: str, resume: bool) -> None:
+        """Start fresh, or (``resume``) continue a run of the same inputs and settings."""
+        state_file = self.path / "state.json"
+        if resume and state_file.is_file():
+            state = json.loads(state_file.read_text())
+            if state.get("inputs") != inputs:
+                raise CaptureError("cannot resume: the input capture changed since the interrupted "
+                                   "run", self.path, fix="rerun without --resume to start over")
+            if state.get("settings") != settings:
+                raise CaptureError("cannot resume: the configuration changed since the interrupted "
+                                   "run", self.path, fix="rerun without --resume, or with the "
+                                                         "configuration of the first run")
+            self.state = state
+            return
+        if self.path.exists():
+            shutil.rmtree(self.path)
+        (self.path / "capture").mkdir(parents=True)
+        self.state = {"version": WORK_VERSION, "inputs": inputs, "settings": settings, "done": []}
+        self.save()
+
+    def save(self) -> None:
+        from relume.imageio import atomic_path
+
+        with atomic_path(self.path / "state.json") as tmp:
+            tmp.write_text(json.dumps(self.state, indent=2, sort_keys=True))
+
+    def done(self, stage: str) -> bool:
+        return stage in self.state["done"]
+
+    def finish(self, stage: str) -> None:
+        self.state["done"].append(stage)
+        self.save()
+
+
+# ---------------------------------------------------------------------------------------------
+# The run
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class RunSummary:
+    """What a run did: counts and seconds per stage (for the log, never for the files)."""
+
+    measured: int = 0
+    synthesised: int = 0
+    seconds: dict = dataclass_field(default_factory=dict)
+    resumed: list = dataclass_field(default_factory=list)
+    reports: int = 0
+    extrapolated_share: float = 0.0
+    regularised_share: float = 0.0
+
+    def lines(self) -> list[str]:
+        out = [f"{self.measured} measured + {self.synthesised} synthesised directions"]
+        for stage, seconds in self.seconds.items():
+            note = " (resumed)" if stage in self.resumed else ""
+            out.append(f"  {stage:<13}{seconds:8.1f} s{note}")
+        out.append(f"  pixels extrapolated {100 * self.extrapolated_share:.2f}%, regularised by "
+                   f"priors {100 * self.regularised_share:.2f}%")
+        if self.reports:
+            out.append(f"  {self.reports} edges lost a shadow in the level-set blend (paper 7.1); "
+                       f"listed in field.json")
+        return out
+
+
+def upsample(field: ReflectanceField, output: str | Path, config: Config | None = None,
+             levels: int | None = None, priors: bool = True, fmt: str = "exr",
+             resume: bool = False, overwrite: bool = False, workers: int = 1,
+             progress: bool = False, echo: Callable[[str], None] = lambda _: None,
+             stop_after: str | None = None) -> RunSummary:
+    """Upsample ``field`` and write the dense field to ``output`` (module docstring).
+
+    Parameters
+    ----------
+    field : the measured capture.
+    output : folder (RTI capture) or zarr store to create.
+    config : parameters of the method (the paper's defaults).
+    levels : subdivision rounds (default ``config.levels``).
+    priors : regularise with image-based priors (section 6.2).
+    fmt : ``exr`` (linear float), ``png16`` (sRGB 16-bit) or ``zarr``.
+    resume : continue an interrupted run of the same inputs and configuration.
+    overwrite : replace an existing ``output``.
+    workers : processes for hole filling, map upsampling and synthesis.
+    stop_after : stop after this stage (tests use it to simulate an interruption).
+    """
+    config = config or Config()
+    levels = config.levels if levels is None else int(levels)
+    output = Path(output)
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}; use exr, png16 or zarr")
+    if output.exists() and not overwrite:
+        raise CaptureError("output already exists", output, fix="choose a new path or pass --overwrite")
+    work = WorkFolder.for_output(output)
+    work.open(field_hash(field), config_hash(config, levels, priors, fmt), resume)
+    summary = RunSummary(measured=field.n)
+
+    seg = _stage(work, "segmentation", summary, echo,
+                 lambda: _segment(field, config, workers, progress, work),
+                 lambda: _load_segmentation(work))
+    if stop_after == "segmentation":
+        return summary
+    maps = _stage(work, "maps", summary, echo,
+                  lambda: _upsample_maps(field, seg, levels, workers, progress, work),
+                  lambda: _load_maps(work))
+    summary.synthesised = len(maps.directions) - field.n
+    summary.reports = len(maps.reports)
+    if stop_after == "maps":
+        return summary
+    start = time.perf_counter()
+    stats = synthesise_all(field, seg, maps, work.path / "capture", config, priors, fmt, workers,
+                           progress, stop_after)
+    summary.seconds["synthesis"] = time.perf_counter() - start
+    summary.extrapolated_share, summary.regularised_share = stats
+    if stop_after == "synthesis-partial":
+        return summary
+    work.finish("synthesis")
+    _finalise(field, maps, work, output, config, levels, priors, fmt, overwrite)
+    for line in summary.lines():
+        echo(line)
+    return summary
+
+
+def _stage(work: WorkFolder, name: str, summary: RunSummary, echo, compute, load):
+    start = time.perf_counter()
+    if work.done(name):
+        result = load()
+        summary.resumed.append(name)
+    else:
+        result = compute()
+        work.finish(name)
+    summary.seconds[name] = time.perf_counter() - start
+    echo(f"{name}: {summary.seconds[name]:.1f} s" + (" (resumed)" if name in summary.resumed else ""))
+    return result
+
+
+def _segment(field, config, workers, progress, work: WorkFolder):
+    from relume.maps import save_maps
+    from relume.segmentation import segment_field
+
+    seg = segment_field(field, config, workers=workers, progress=progress)
+    tmp = work.path / "segmentation.zarr.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_maps(field, seg, tmp)
+    shutil.rmtree(work.path / "segmentation.zarr", ignore_errors=True)
+    os.replace(tmp, work.path / "segmentation.zarr")
+    return seg
+
+
+def _load_segmentation(work: WorkFolder):
+    from relume.maps import load_maps
+
+    return load_maps(work.path / "segmentation.zarr")[1]
+
+
+def _upsample_maps(field, seg, levels, workers, progress, work: WorkFolder):
+    from relume.upsampling import save_upsampled, upsample_maps
+
+    maps = upsample_maps(field.directions, seg.lit, seg.highlight, levels=levels,
+                         full_sphere=field.full_sphere, workers=workers, progress=progress)
+    save_upsampled(maps, work.path / "maps.npz")
+    return maps
+
+
+def _load_maps(work: WorkFolder):
+    from relume.upsampling import load_upsampled
+
+    return load_upsampled(work.path / "maps.npz")
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthesis, streamed to disk
+# ---------------------------------------------------------------------------------------------
+
+def synthesised_names(count: int, suffix: str = ".exr") -> list[str]:
+    """``sr_00001.exr``, ... for the synthesised directions, in the order of the maps."""
+    width = max(5, len(str(count)))
+    return [f"sr_{i + 1:0{width}d}{suffix}" for i in range(count)]
+
+
+def output_names(field: ReflectanceField, count: int, suffix: str) -> list[str]:
+    """Names of every image of the dense field: the measured ones, then ``sr_*``."""
+    from relume.capture import output_names as measured_names
+
+    return measured_names(field.names, suffix) + synthesised_names(count, suffix)
+
+
+_SYNTH: dict = {}
+
+
+def _synthesise_task(index: int):
+    """Synthesise direction ``index`` of the maps and write it (worker process)."""
+    from relume.imageio import write_image
+
+    s = _SYNTH
+    path = s["folder"] / s["names"][index]
+    image, share = _synthesise_in_memory(index)
+    write_image(path, image, encoding=s["encoding"])
+    return share
+
+
+def synthesise_all(field, seg, maps, folder: Path, config: Config, priors: bool, fmt: str,
+                   workers: int, progress: bool, stop_after: str | None = None) -> tuple[float, float]:
+    """Write every image of the dense field into ``folder`` that is not there yet: measured
+    images as they are, synthesised ones by :func:`relume.synthesis.synthesise`. Returns the
+    mean shares of extrapolated and regularised pixels of the images synthesised now."""
+    from tqdm import tqdm
+
+    from relume.imageio import write_image
+    from relume.synthesis import measured_blurred_shadows
+
+    suffix = FORMATS[fmt]
+    encoding = "srgb" if fmt == "png16" else "linear"
+    names = output_names(field, len(maps.directions) - field.n, suffix)
+    for i in range(field.n):
+        if not (folder / names[i]).is_file():
+            write_image(folder / names[i], field.images[i], encoding=encoding)
+    todo = [k for k in range(field.n, len(maps.directions)) if not (folder / names[k]).is_file()]
+    if stop_after == "synthesis-partial":
+        todo = todo[: len(todo) // 2]
+    if not todo:
+        return 0.0, 0.0
+    _SYNTH.update(folder=folder, names=names, maps=maps, diffuse=seg.diffuse, priors=priors,
+                  config=config, encoding=encoding,
+                  sbar=measured_blurred_shadows(maps, config.shadow_blur_neighbours))
+    bar = tqdm(total=len(todo), desc="synthesis", unit="img", leave=False,
+               disable=None if progress else True)
+    shares = []
+    try:
+        for share in _map_tasks(_synthesise_task, todo, workers):
+            shares.append(share)
+            bar.update()
+    finally:
+        bar.close()
+        _SYNTH.clear()
+    shares = np.asarray(shares)
+    return float(shares[:, 0].mean()), float(shares[:, 1].mean())
+
+
+def _map_tasks(task, items: list, workers: int):
+    if workers <= 1:
+        for item in items:
+            yield task(item)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        yield from pool.map(task, items, chunksize=8)
+
+
+# ---------------------------------------------------------------------------------------------
+# The output capture
+# ---------------------------------------------------------------------------------------------
+
+def field_description(field, maps, config: Config, levels: int, priors: bool, fmt: str,
+                      names: list[str]) -> dict:
+    """The content of ``field.json``: every direction, measured or synthesised, and how."""
+    lights = []
+    for k, name in enumerate(names):
+        entry = {"name": name, "direction": [float(v) for v in maps.directions[k]],
+                 "measured": bool(k < field.n), "level": int(maps.level[k])}
+        if k >= field.n:
+            entry["parents"] = [int(v) for v in maps.parents[k]]
+        lights.append(entry)
+    return {
+        "format": "relume-upsampled-field", "version": 1,
+        "encoding": "srgb" if fmt == "png16" else "linear",
+        "levels": levels, "priors": priors,
+        "counts": {"measured": field.n, "synthesised": len(names) - field.n},
+        "config": config.to_dict(),
+        "input": {"source": str(field.metadata.get("source", "")), "hash": field_hash(field),
+                  "files": file_hashes(field)},
+        "edge_reports": [{"level": r.level, "ends": [int(e) for e in r.ends],
+                          "direction": int(r.direction), "message": r.message} for r in maps.reports],
+        "lights": lights,
+    }
+
+
+def _finalise(field, maps, work: WorkFolder, output: Path, config, levels, priors, fmt, overwrite):
+    from relume.capture import replace_directory, write_lp
+
+    folder = work.path / "capture"
+    names = output_names(field, len(maps.directions) - field.n, FORMATS[fmt])
+    description = field_description(field, maps, config, levels, priors, fmt, names)
+    write_lp(folder / "dirs.lp", names, maps.directions)
+    (folder / "field.json").write_text(json.dumps(description, indent=1, sort_keys=True) + "\n")
+    (folder / "relume.json").write_text(json.dumps(
+        {"encoding": description["encoding"], "metadata": {"upsampled": True}}, indent=2,
+        sort_keys=True) + "\n")
+    if fmt == "zarr":
+        _exr_folder_to_zarr(folder, output, overwrite)
+    else:
+        replace_directory(folder, output)
+    shutil.rmtree(work.path, ignore_errors=True)
+
+
+def _exr_folder_to_zarr(folder: Path, output: Path, overwrite: bool) -> None:
+    """Stream an EXR capture folder into a zarr store, one image at a time."""
+    import zarr
+
+    from relume.capture import ZARR_TAG, atomic_directory, parse_lp, validate_directions
+    from relume.imageio import read_image
+
+    entries = parse_lp(folder / "dirs.lp")
+    directions = validate_directions(entries, folder / "dirs.lp", full_sphere=True)
+    first, _ = read_image(folder / entries[0].filename)
+    description = json.loads((folder / "field.json").read_text())
+    with atomic_directory(output) as tmp:
+        root = zarr.open_group(str(tmp), mode="w")
+        root.attrs.update({"format": ZARR_TAG, "version": 1, "directions": directions.tolist(),
+                           "names": [e.filename for e in entries],
+                           "metadata": {"encoding": "linear", "upsampled": True,
+                                        "field": {k: v for k, v in description.items() if k != "lights"}}})
+        images = root.create_array("images", shape=(len(entries),) + first.shape, dtype="float32",
+                                   chunks=(1, min(256, first.shape[0]), min(256, first.shape[1]),
+                                           first.shape[2]))
+        for i, entry in enumerate(entries):
+            images[i] = read_image(folder / entry.filename)[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# The bench's superres method: only the dense directions the test lights need
+# ---------------------------------------------------------------------------------------------
+
+def predict_superres(train: ReflectanceField, directions: np.ndarray, priors: bool = True,
+                     config: Config | None = None, workers: int | None = None):
+    """Predict images at ``directions`` from the upsampled field of ``train`` (issue: superres).
+
+    Segments ``train``, upsamples its maps, then synthesises only the dense directions that the
+    queries need (the corners of the dense triangles containing them) and blends them
+    barycentrically on the dense triangulation, exactly as relighting the full upsampled field
+    with ``linear`` would (each synthesised image depends only on its own index, so the
+    images are those of a full run).
+
+    Returns ``(images (q, H, W, C), info)`` with the shares of pixels extrapolated and
+    regularised over the synthesised images used.
+    """
+    from relume.segmentation import segment_field
+    from relume.sphere import barycentric_weights, triangulate
+    from relume.synthesis import measured_blurred_shadows, synthesise
+    from relume.upsampling import upsample_maps
+
+    config = config or Config()
+    workers = workers or os.cpu_count() or 1
+    seg = segment_field(train, config, workers=workers)
+    maps = upsample_maps(train.directions, seg.lit, seg.highlight, levels=config.levels,
+                         full_sphere=train.full_sphere, workers=workers)
+    corners, weights = barycentric_weights(triangulate(maps.directions, train.full_sphere),
+                                           np.asarray(directions, dtype=np.float64))
+    needed = sorted(set(int(k) for k in corners[weights > 1e-6].ravel()))
+    synthesised = [k for k in needed if k >= train.n]
+    _SYNTH.update(maps=maps, diffuse=seg.diffuse, priors=priors, config=config,
+                  sbar=measured_blurred_shadows(maps, config.shadow_blur_neighbours))
+    try:
+        results = list(_map_tasks(_synthesise_in_memory, synthesised, workers))
+    finally:
+        _SYNTH.clear()
+    images = {k: image for k, (image, _) in zip(synthesised, results)}
+    images.update({k: train.images[k] for k in needed if k < train.n})
+    out = np.zeros((len(directions),) + train.shape, dtype=np.float32)
+    for q, (idx, w) in enumerate(zip(corners, weights)):
+        for k, wk in zip(idx, w):
+            if wk > 1e-6:
+                out[q] += np.float32(wk) * images[int(k)]
+    shares = np.asarray([s for _, s in results]) if results else np.zeros((1, 2))
+    info = {"extrapolated_share": float(shares[:, 0].mean()),
+            "regularised_share": float(shares[:, 1].mean()),
+            "synthesised_images": len(synthesised), "dense_directions": len(maps.directions),
+            "edge_reports": len(maps.reports)}
+    return out, info
+
+
+def _synthesise_in_memory(index: int):
+    from relume.synthesis import synthesise
+
+    s = _SYNTH
+    image, stats = synthesise(index, s["maps"], s["diffuse"], s["sbar"], priors=s["priors"],
+                              config=s["config"])
+    return image, (stats.extrapolated_share, stats.regularised_share)
