@@ -400,16 +400,32 @@ class Segmentation:
     lit: np.ndarray
 
 
-def exemplar_neighbours(directions: np.ndarray, full_sphere: bool = False,
-                        most: int = 6) -> list[np.ndarray]:
-    """For every light, the neighbouring directions whose images lend exemplars to its hole
-    filling (paper 4.1: "the images for neighbouring light configurations"): its neighbours on
-    the triangulation, nearest first, at most ``most``."""
-    tri = triangulate(directions, full_sphere=full_sphere)
+def exemplar_neighbours(directions: np.ndarray, masks: np.ndarray, most: int = 6,
+                        candidates: int = 12) -> list[np.ndarray]:
+    """For every light, the directions whose images lend exemplars to its hole filling (paper
+    4.1: "the images for neighbouring light configurations", their highlights removed).
+
+    Of the ``candidates`` nearest directions, the ``most`` whose own highlight masks cover the
+    least of this image's hole (nearest first among equals). On a flat glossy surface (gold
+    leaf) the nearest lights often put their highlight on the same region; an exemplar that
+    sees that region without highlight is then the only source of its true appearance.
+    (Measured on the gilded icon: with the graph neighbours alone, images 10 and 15 had no
+    exemplar of the unlit halo and the fill copied the face into it.)
+    """
+    from relume.sphere import nearest_directions
+
+    k = min(candidates + 1, len(directions))
+    angles, order = nearest_directions(directions, directions, k)
     out = []
-    for i, nbrs in enumerate(neighbours(tri)):
-        order = np.argsort(angle_between(directions[nbrs], directions[i]))
-        out.append(np.asarray(nbrs)[order][:most])
+    for i in range(len(directions)):
+        others = [int(j) for j in order[i] if j != i][:candidates]
+        hole = masks[i]
+        if not hole.any():
+            out.append(np.asarray(others[:most], dtype=np.int64))
+            continue
+        covered = [np.count_nonzero(masks[j] & hole) / np.count_nonzero(hole) for j in others]
+        ranked = sorted(range(len(others)), key=lambda r: (round(covered[r], 2), r))
+        out.append(np.asarray([others[r] for r in ranked[:most]], dtype=np.int64))
     return out
 
 
@@ -453,7 +469,7 @@ def separate_highlights(images: np.ndarray, masks: np.ndarray, directions: np.nd
     diffuse = np.empty(images.shape, dtype=np.float32)
     highlight = np.empty(images.shape, dtype=np.float32)
     tasks = [(i, nbrs, seed + i) for i, nbrs in
-             enumerate(exemplar_neighbours(directions, full_sphere))]
+             enumerate(exemplar_neighbours(directions, masks))]
     bar = _progress_bar(len(tasks), progress, "highlight separation")
     if workers <= 1:
         results = ((i, separate_highlight(images, masks, i, nbrs, radius, s)) for i, nbrs, s in tasks)

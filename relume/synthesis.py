@@ -1,0 +1,675 @@
+"""Image synthesis for intermediate light directions (paper section 6; METHOD.md "Synthesis").
+
+For a target direction ``k`` of the upsampled set the image is made in three steps:
+
+1. **Reconstruction based on shadow maps** (paper 6.1, :func:`reconstruct`). Blurred shadow
+   maps ``Sbar`` (the mean of the binary shadow maps of the 10 nearest directions of the
+   upsampled set, :func:`blurred_shadows`) say how lit pixel ``(x, y)`` is at ``k`` and in
+   which state the measured corners ``a, b, c`` of ``k``'s triangle observed it. Two
+   hypotheses are built per pixel, ``R_lit`` and ``R_shadowed``: barycentric interpolation of
+   the highlight-free images ``D`` where all corners reliably saw the pixel in that state, else
+   a robust two-band spherical-harmonic fit to the nearby measured samples observed in that
+   state, evaluated at ``k``. They are mixed as ``Sbar_k R_lit + (1 - Sbar_k) R_shadowed``.
+2. **Regularisation with image-based priors** (paper 6.2, :func:`regularise`): Wexler-style
+   iterations over the uncertain pixels (extrapolated, or ``0 < Sbar_k < 1``) with windows
+   matched up to an intensity scale in the ``D`` of neighbouring measured directions.
+3. **Highlights**: the warped highlight layer ``H_k`` of the upsampled maps is added
+   (:func:`synthesise`).
+
+Everything is per image, arrays in and arrays out; the per-pixel work (the SH fits) is a numba
+kernel over the pixels that need it, the patch search is :mod:`relume.patches`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy.ndimage import binary_dilation
+from scipy.spatial import cKDTree
+
+from relume.color import LUMINANCE_WEIGHTS
+from relume.patches import NNF, patchmatch, vote
+from relume.sphere import DROP_BELOW, nearest_directions, normalize, real_sh
+
+__all__ = [
+    "Reconstruction",
+    "blur_neighbours",
+    "blurred_shadow",
+    "blurred_shadows",
+    "measured_blurred_shadows",
+    "prior_sources",
+    "reconstruct",
+    "regularise",
+    "synthesise",
+]
+
+#: Robust weight functions of the IRLS fit (kernel codes).
+_ROBUST = {"huber": 0, "tukey": 1, "none": 2}
+#: Tuning constants (95 % efficiency under Gaussian noise) of the Huber and Tukey weights.
+_HUBER_K = 1.345
+_TUKEY_C = 4.685
+
+
+# ---------------------------------------------------------------------------------------------
+# Blurred shadow maps (paper 6.1)
+# ---------------------------------------------------------------------------------------------
+
+def blur_neighbours(directions: np.ndarray, queries: np.ndarray,
+                    neighbours: int = 10) -> np.ndarray:
+    """Indices of the ``neighbours`` nearest directions of the upsampled set for each query.
+
+    One kd-tree shared by all queries (paper 6.1: "averaging over the 10 nearest light
+    directions"). A query that is itself in the set counts as its own nearest neighbour.
+
+    Parameters
+    ----------
+    directions : (m, 3) the upsampled direction set (``UpsampledMaps.directions``).
+    queries : (q, 3) or (3,) query directions.
+    neighbours : number of directions averaged (paper: 10).
+
+    Returns
+    -------
+    (q, neighbours) int indices into ``directions``.
+    """
+    d = normalize(directions)
+    k = min(int(neighbours), len(d))
+    if k < 1:
+        raise ValueError(f"neighbours must be >= 1, got {neighbours}")
+    _, idx = cKDTree(d).query(normalize(np.atleast_2d(queries)), k=k)
+    return np.asarray(idx, dtype=np.int64).reshape(-1, k)
+
+
+def _mean_of_maps(maps, nearest: np.ndarray) -> np.ndarray:
+    """Mean of the binary shadow maps ``nearest`` (k,) of ``maps``, as (H, W) float32."""
+    lit = maps.lit_all(np.asarray(nearest))
+    return (lit.sum(axis=0, dtype=np.uint16) / np.float32(len(nearest))).astype(np.float32)
+
+
+def blurred_shadows(maps, queries, neighbours: int = 10, nearest: np.ndarray | None = None
+                    ) -> np.ndarray:
+    """Blurred shadow maps ``Sbar`` of several directions (paper 6.1; METHOD.md "Synthesis").
+
+    ``Sbar`` is the mean of the binary shadow maps (1 = lit) of the ``neighbours`` nearest
+    directions of the upsampled set: 1 where the pixel is reliably lit around the direction,
+    0 where it is reliably shadowed, in between near a shadow boundary.
+
+    Parameters
+    ----------
+    maps : relume.upsampling.UpsampledMaps.
+    queries : (q,) int indices into ``maps.directions``, or (q, 3) float directions.
+    neighbours : number of directions averaged (paper: 10).
+    nearest : optional precomputed (q, neighbours) table from :func:`blur_neighbours`.
+
+    Returns
+    -------
+    (q, H, W) float32 in [0, 1].
+    """
+    if nearest is None:
+        q = np.asarray(queries)
+        query_dirs = maps.directions[q] if q.dtype.kind in "iu" else q
+        nearest = blur_neighbours(maps.directions, query_dirs, neighbours)
+    h, w = maps.image_shape[:2]
+    out = np.empty((len(nearest), h, w), dtype=np.float32)
+    for i, row in enumerate(nearest):
+        out[i] = _mean_of_maps(maps, row)
+    return out
+
+
+def blurred_shadow(maps, direction_or_index, neighbours: int = 10) -> np.ndarray:
+    """Blurred shadow map ``Sbar`` of one direction (index into ``maps`` or a (3,) vector).
+
+    See :func:`blurred_shadows`. Returns (H, W) float32.
+    """
+    q = np.asarray(direction_or_index)
+    query = q.reshape(1) if q.ndim == 0 else q.reshape(1, 3)
+    return blurred_shadows(maps, query, neighbours)[0]
+
+
+def measured_blurred_shadows(maps, neighbours: int = 10) -> np.ndarray:
+    """``Sbar`` of every measured direction (the ``Sbar_a, Sbar_b, Sbar_c`` of paper 6.1 that
+    every target needs; compute once per field).
+
+    Parameters
+    ----------
+    maps : relume.upsampling.UpsampledMaps (measured directions first).
+    neighbours : number of directions averaged (paper: 10).
+
+    Returns
+    -------
+    (n, H, W) float32.
+    """
+    return blurred_shadows(maps, np.arange(maps.n_measured), neighbours)
+
+
+# ---------------------------------------------------------------------------------------------
+# Robust two-band SH fit (numba)
+# ---------------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def _solve4(a, b, out):  # pragma: no cover - numba
+    """Solve the symmetric 4x4 system ``a x = b`` (b: (4, C)) by Gaussian elimination with
+    partial pivoting, into ``out``; False if a pivot is (relatively) tiny."""
+    m = a.copy()
+    r = b.copy()
+    n, c = r.shape
+    scale = 0.0
+    for i in range(n):
+        scale = max(scale, abs(m[i, i]))
+    if scale <= 0.0:
+        return False
+    for col in range(n):
+        piv = col
+        for row in range(col + 1, n):
+            if abs(m[row, col]) > abs(m[piv, col]):
+                piv = row
+        if abs(m[piv, col]) <= 1e-12 * scale:
+            return False
+        if piv != col:
+            for j in range(n):
+                m[col, j], m[piv, j] = m[piv, j], m[col, j]
+            for j in range(c):
+                r[col, j], r[piv, j] = r[piv, j], r[col, j]
+        for row in range(col + 1, n):
+            f = m[row, col] / m[col, col]
+            for j in range(col, n):
+                m[row, j] -= f * m[col, j]
+            for j in range(c):
+                r[row, j] -= f * r[col, j]
+    for col in range(n - 1, -1, -1):
+        for j in range(c):
+            s = r[col, j]
+            for k in range(col + 1, n):
+                s -= m[col, k] * out[k, j]
+            out[col, j] = s / m[col, col]
+    return True
+
+
+@njit(cache=True)
+def _sh_fit_kernel(pixels, cand, basis, basis_k, diffuse, sbar, lit_state, min_weight,
+                   min_samples, iterations, robust, lum, max_gain, values,
+                   ok):  # pragma: no cover - numba
+    """Per pixel of ``pixels``: robust weighted least squares of the 4 two-band SH
+    coefficients to the samples ``cand`` seen in the wanted state, evaluated at ``k``.
+
+    diffuse (n, P, C), sbar (n, P); basis (J, 4) SH of the candidate directions, basis_k (4,).
+    Writes values (Q, C) and ok (Q,).
+    """
+    n_cand = cand.shape[0]
+    channels = diffuse.shape[2]
+    sel = np.empty(n_cand, np.int64)
+    prior = np.empty(n_cand)
+    rw = np.empty(n_cand)
+    resid = np.empty(n_cand)
+    a = np.empty((4, 4))
+    b = np.empty((4, channels))
+    coef = np.zeros((4, channels))
+    for q in range(pixels.shape[0]):
+        p = pixels[q]
+        count = 0
+        for j in range(n_cand):
+            s = sbar[cand[j], p]
+            w = s if lit_state else 1.0 - s
+            if w > min_weight:
+                sel[count] = j
+                prior[count] = w
+                rw[count] = 1.0
+                count += 1
+        ok[q] = False
+        if count < min_samples:
+            continue
+        top = np.zeros(channels)
+        mean_lum = 0.0
+        for i in range(count):
+            v = 0.0
+            for c in range(channels):
+                x = diffuse[cand[sel[i]], p, c]
+                top[c] = max(top[c], x)
+                v += lum[c] * x
+            mean_lum += abs(v)
+        mean_lum /= count
+        floor = 1e-3 * mean_lum + 1e-9      # robust scale floor: exact data has MAD 0
+        solved = False
+        for it in range(iterations + 1):
+            a[:, :] = 0.0
+            b[:, :] = 0.0
+            effective = 0
+            for i in range(count):
+                w = prior[i] * rw[i]
+                if w <= 0.0:
+                    continue
+                effective += 1
+                j = sel[i]
+                for u in range(4):
+                    yu = basis[j, u] * w
+                    for v in range(4):
+                        a[u, v] += yu * basis[j, v]
+                    for c in range(channels):
+                        b[u, c] += yu * diffuse[cand[j], p, c]
+            if effective < 4:
+                break
+            for u in range(4):          # tiny ridge: keeps a nearly planar sample set solvable
+                a[u, u] += 1e-9 * (a[0, 0] + 1e-30)
+            if not _solve4(a, b, coef):
+                break
+            solved = True
+            if it == iterations or robust == 2:
+                break
+            # luminance residuals -> robust weights shared by all channels
+            for i in range(count):
+                j = sel[i]
+                r = 0.0
+                for c in range(channels):
+                    pred = 0.0
+                    for u in range(4):
+                        pred += basis[j, u] * coef[u, c]
+                    r += lum[c] * (diffuse[cand[j], p, c] - pred)
+                resid[i] = abs(r)
+            sigma = max(1.4826 * np.median(resid[:count]), floor)
+            tukey = robust == 1 and it > 0      # Tukey after one Huber step (needs a good start)
+            for i in range(count):
+                r = resid[i]
+                if tukey:
+                    t = r / (_TUKEY_C * sigma)
+                    rw[i] = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
+                else:
+                    lim = _HUBER_K * sigma
+                    rw[i] = 1.0 if r <= lim else lim / r
+        if not solved:
+            continue
+        for c in range(channels):
+            v = 0.0
+            for u in range(4):
+                v += basis_k[u] * coef[u, c]
+            values[q, c] = min(max(v, 0.0), max_gain * top[c])
+        ok[q] = True
+
+
+def _luminance_weights(channels: int) -> np.ndarray:
+    if channels == 3:
+        return LUMINANCE_WEIGHTS.astype(np.float64)
+    return np.full(channels, 1.0 / channels)
+
+
+def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarray,
+                   sbar_measured: np.ndarray, measured_directions: np.ndarray, lit_state: bool,
+                   sh_neighbours: int = 16, min_samples: int = 6, min_weight: float = 0.5,
+                   robust: str = "tukey", irls_iterations: int = 5, max_gain: float = 2.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Robust two-band SH extrapolation of one hypothesis at ``direction`` (paper 6.1 case 3).
+
+    Sample selection (METHOD.md: "nearby measured directions observed in that state"): the
+    ``sh_neighbours`` measured directions nearest to ``direction``; per pixel, sample ``j`` has
+    the prior weight ``w_j = Sbar_j`` for the lit hypothesis and ``1 - Sbar_j`` for the
+    shadowed one, and only samples with ``w_j > min_weight`` enter the fit. The model is the
+    two-band real SH (4 coefficients: a constant and the three linear terms, which is exact
+    for a lit Lambertian point and for a constant shadowed one), fitted by weighted least
+    squares and then IRLS: residuals are taken on luminance, their scale is the MAD
+    (``1.4826 median |r|``, floored at 1e-3 of the mean sample luminance so exact data stays
+    solvable), and the robust weights, shared by all channels, are Huber's
+    (``k = 1.345``) or, for ``robust="tukey"``, one Huber step followed by Tukey's biweight
+    (``c = 4.685``, which rejects gross outliers such as misclassified samples completely).
+
+    The value is clamped to ``[0, max_gain * max(sample)]`` per channel: radiance is never
+    negative, and the cap stops a badly conditioned extrapolation from running away.
+
+    Parameters
+    ----------
+    direction : (3,) target direction ``k``.
+    pixels : (Q,) flat pixel indices to fit.
+    diffuse : (n, H, W, C) highlight-free measured images ``D``.
+    sbar_measured : (n, H, W) their blurred shadow maps.
+    measured_directions : (n, 3).
+    lit_state : True for ``R_lit``, False for ``R_shadowed``.
+    sh_neighbours : candidate samples (METHOD.md: 12-20; default 16).
+    min_samples : fewer selected samples than this: no fit (default 6 for 4 unknowns).
+    min_weight : prior weight a sample needs to be selected (default 0.5).
+    robust : "tukey" (default), "huber" or "none".
+    irls_iterations : IRLS re-weighting steps after the first solve (default 5).
+    max_gain : upper clamp relative to the brightest selected sample (default 2).
+
+    Returns
+    -------
+    values (Q, C) float32 and ok (Q,) bool (False: too few samples or singular; value 0).
+    """
+    if robust not in _ROBUST:
+        raise ValueError(f"robust must be one of {sorted(_ROBUST)}, got {robust!r}")
+    n, h, w, c = diffuse.shape
+    pixels = np.ascontiguousarray(pixels, dtype=np.int64)
+    values = np.zeros((len(pixels), c), dtype=np.float64)
+    ok = np.zeros(len(pixels), dtype=np.bool_)
+    if len(pixels) == 0:
+        return values.astype(np.float32), ok
+    _, cand = nearest_directions(measured_directions, direction, min(int(sh_neighbours), n))
+    cand = np.ascontiguousarray(cand[0], dtype=np.int64)
+    basis = np.ascontiguousarray(real_sh(measured_directions[cand], 2))
+    basis_k = np.ascontiguousarray(real_sh(direction, 2)[0])
+    _sh_fit_kernel(pixels, cand, basis, basis_k, diffuse.reshape(n, h * w, c),
+                   sbar_measured.reshape(n, h * w), bool(lit_state), float(min_weight),
+                   int(min_samples), int(irls_iterations), _ROBUST[robust],
+                   _luminance_weights(c), float(max_gain), values, ok)
+    return values.astype(np.float32), ok
+
+
+# ---------------------------------------------------------------------------------------------
+# Reconstruction based on shadow maps (paper 6.1)
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Reconstruction:
+    """The diffuse reconstruction ``R_reco`` of one target (paper 6.1).
+
+    Attributes
+    ----------
+    image : (H, W, C) float32, ``Sbar_k R_lit + (1 - Sbar_k) R_shadowed``.
+    lit_part, shadow_part : (H, W, C) float32, the hypotheses ``R_lit`` and ``R_shadowed``
+        (0 where the hypothesis has no weight and was not computed).
+    extrapolated : (H, W) bool, a hypothesis with weight came from the SH fit.
+    uncertain : (H, W) bool, ``extrapolated`` or ``0 < Sbar_k < 1`` or a fallback: the pixels
+        the image-based priors regularise (paper 6.2).
+    fallback : (H, W) bool, a hypothesis with weight needed the SH fit but had too few samples
+        and took the other hypothesis or plain barycentric interpolation instead.
+    """
+
+    image: np.ndarray
+    lit_part: np.ndarray
+    shadow_part: np.ndarray
+    extrapolated: np.ndarray
+    uncertain: np.ndarray
+    fallback: np.ndarray
+
+
+def _interpolate(diffuse: np.ndarray, corners: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation ``sum_i w_i D[corner_i]`` (H, W, C) float32."""
+    out = np.zeros(diffuse.shape[1:], dtype=np.float32)
+    for i, wi in zip(corners, weights):
+        out += np.float32(wi) * diffuse[i]
+    return out
+
+
+def _hypothesis(lit_state: bool, needed: np.ndarray, reliable: np.ndarray, interp: np.ndarray,
+                direction, diffuse, sbar_measured, measured_directions, fit_options):
+    """One hypothesis (paper 6.1 cases 1-3): interpolation where the corners reliably agree
+    with the state, the SH fit elsewhere. Returns the part and the (H, W) masks of the pixels
+    that have a value (``done``) and of those that came from the fit (``extrapolated``)."""
+    part = np.zeros_like(interp)
+    direct = needed & reliable
+    part[direct] = interp[direct]
+    todo = np.flatnonzero(needed & ~reliable)
+    values, ok = sh_extrapolate(direction, todo, diffuse, sbar_measured, measured_directions,
+                                lit_state, **fit_options)
+    flat = part.reshape(-1, part.shape[-1])
+    flat[todo[ok]] = values[ok]
+    extrapolated = np.zeros(needed.size, dtype=bool)
+    extrapolated[todo[ok]] = True
+    extrapolated = extrapolated.reshape(needed.shape)
+    return part, direct | extrapolated, extrapolated
+
+
+def _fall_back(part, missing, other, other_done, interp) -> None:
+    """Fill the pixels of a hypothesis that could not be fitted (too few samples), in place:
+    with the other hypothesis where it has a value (the data nearby say nothing about this
+    state, so the mix renormalises onto the state that was observed), else with plain
+    barycentric interpolation."""
+    use_other = missing & other_done
+    part[use_other] = other[use_other]
+    rest = missing & ~other_done
+    part[rest] = interp[rest]
+
+
+def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray,
+                sbar_k: np.ndarray, sbar_measured: np.ndarray, diffuse: np.ndarray,
+                measured_directions: np.ndarray, sh_neighbours: int = 16, min_samples: int = 6,
+                min_weight: float = 0.5, robust: str = "tukey", irls_iterations: int = 5,
+                max_gain: float = 2.0) -> Reconstruction:
+    """Reconstruction based on shadow maps, ``R_reco`` (paper 6.1; METHOD.md "Synthesis").
+
+    Per pixel and per hypothesis (lit, shadowed), computed only where it has weight
+    (``Sbar_k > 0`` for lit, ``Sbar_k < 1`` for shadowed):
+
+    * all corners ``a, b, c`` (those with weight > 1e-6) reliably in that state (``Sbar == 1``
+      for lit, ``== 0`` for shadowed): barycentric interpolation of ``D``;
+    * otherwise a robust two-band SH fit to nearby measured samples observed in that state,
+      evaluated at ``k`` (:func:`sh_extrapolate`, where the choices are documented);
+    * too few samples for the fit: the other hypothesis where it has a value, else plain
+      barycentric interpolation of ``D`` (flagged in ``fallback``); never NaN.
+
+    Then ``R_reco = Sbar_k R_lit + (1 - Sbar_k) R_shadowed``. A target with all-zero weights
+    (below a dome's horizon) has no information and reconstructs to black.
+
+    Parameters
+    ----------
+    direction : (3,) the target direction ``k``.
+    triangle : (3,) int, measured directions of the triangle containing ``k``.
+    weights : (3,) its barycentric weights.
+    sbar_k : (H, W) blurred shadow map of ``k`` (:func:`blurred_shadow`).
+    sbar_measured : (n, H, W) blurred shadow maps of the measured directions.
+    diffuse : (n, H, W, C) highlight-free measured images ``D``.
+    measured_directions : (n, 3).
+    sh_neighbours, min_samples, min_weight, robust, irls_iterations, max_gain :
+        the SH fit, see :func:`sh_extrapolate` (defaults 16, 6, 0.5, "tukey", 5, 2).
+
+    Returns
+    -------
+    Reconstruction
+    """
+    diffuse = np.asarray(diffuse, dtype=np.float32)
+    sbar_k = np.asarray(sbar_k, dtype=np.float32)
+    weights = np.asarray(weights, dtype=np.float64)
+    keep = weights > DROP_BELOW
+    corners = np.asarray(triangle)[keep]
+    w = weights[keep]
+    h, wd, c = diffuse.shape[1:]
+    if len(corners) == 0:
+        zero = np.zeros((h, wd, c), np.float32)
+        none = np.zeros((h, wd), bool)
+        return Reconstruction(zero, zero.copy(), zero.copy(), none, none.copy(), none.copy())
+    w = w / w.sum()
+    interp = _interpolate(diffuse, corners, w)
+    sbar_c = sbar_measured[corners]
+    fit_options = dict(sh_neighbours=sh_neighbours, min_samples=min_samples,
+                       min_weight=min_weight, robust=robust, irls_iterations=irls_iterations,
+                       max_gain=max_gain)
+    direction = normalize(np.asarray(direction, dtype=np.float64))
+    common = (direction, diffuse, sbar_measured, measured_directions, fit_options)
+    need_lit, need_sh = sbar_k > 0, sbar_k < 1
+    lit_part, done_lit, ext_lit = _hypothesis(True, need_lit, np.all(sbar_c >= 1.0, axis=0),
+                                              interp, *common)
+    shadow_part, done_sh, ext_sh = _hypothesis(False, need_sh, np.all(sbar_c <= 0.0, axis=0),
+                                               interp, *common)
+    fallback = (need_lit & ~done_lit) | (need_sh & ~done_sh)
+    _fall_back(lit_part, need_lit & ~done_lit, shadow_part, done_sh, interp)
+    _fall_back(shadow_part, need_sh & ~done_sh, lit_part, done_lit, interp)
+    s = sbar_k[..., None]
+    image = (s * lit_part + (1.0 - s) * shadow_part).astype(np.float32)
+    extrapolated = ext_lit | ext_sh
+    uncertain = extrapolated | fallback | ((sbar_k > 0) & (sbar_k < 1))
+    return Reconstruction(image, lit_part, shadow_part, extrapolated, uncertain, fallback)
+
+
+# ---------------------------------------------------------------------------------------------
+# Regularisation with image-based priors (paper 6.2)
+# ---------------------------------------------------------------------------------------------
+
+def _tiles(centres: np.ndarray, tile: int, pad: int):
+    """Boxes ``(core, padded)`` of the tiles holding any window centre; slices in image
+    coordinates. Each centre lies in exactly one core."""
+    h, w = centres.shape
+    for y0 in range(0, h, tile):
+        for x0 in range(0, w, tile):
+            y1, x1 = min(y0 + tile, h), min(x0 + tile, w)
+            if not centres[y0:y1, x0:x1].any():
+                continue
+            core = (slice(y0, y1), slice(x0, x1))
+            box = (slice(max(y0 - pad, 0), min(y1 + pad, h)),
+                   slice(max(x0 - pad, 0), min(x1 + pad, w)))
+            yield core, box
+
+
+def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: np.ndarray,
+               radius: int = 3, iterations: int = 3, sigma_percentile: float = 75.0,
+               seed: int = 0, patch_iterations: int = 2, search_radius: int | None = None,
+               locality: float = 0.05, samples: int = 1, tile: int = 64) -> np.ndarray:
+    """Regularisation with image-based priors (paper 6.2; METHOD.md "Synthesis").
+
+    Wexler et al.'s iterations restricted to ``uncertain``: every window of radius ``radius``
+    overlapping an uncertain pixel finds its best window in the highlight-free images
+    ``diffuse_neighbours`` of neighbouring measured directions up to an intensity scale
+    (``lam = <E, I> / <I, I>``, :func:`relume.patches.patchmatch` with
+    ``scale_invariant=True``), weighted by ``exp(-d / (2 sigma^2))`` with ``sigma^2`` the
+    ``sigma_percentile`` percentile of the match distances, and each uncertain pixel becomes
+    the weighted mean of the scaled candidates of all windows covering it
+    (:func:`relume.patches.vote`). Pixels outside ``uncertain`` never change.
+
+    The images of one capture are registered, so the right exemplar is nearly always close to
+    the same pixel (what moves with the light is a shadow edge or shading, by a few pixels
+    between neighbouring lights). The search therefore starts at the identity (same pixel, the
+    first source) and its random search is bounded by ``search_radius`` (default two window
+    widths, ``2 (2 radius + 1)`` px), and a locality term penalises displacement: a shift of
+    one window radius costs ``locality`` times the mean squared intensity of the estimate over
+    the uncertain pixels (so the term is independent of the image's exposure). Work is
+    restricted to ``tile`` x ``tile`` tiles holding window centres, each searched within its
+    own box padded by ``radius + search_radius``; the votes are cast once over the image.
+
+    Parameters
+    ----------
+    estimate : (H, W, C) the current estimate ``E_0`` (``R_reco``).
+    uncertain : (H, W) bool, the pixels to regularise.
+    diffuse_neighbours : (S, H, W, C) ``D`` of neighbouring measured directions, nearest first.
+    radius : window radius L (7x7 windows: 3).
+    iterations : regularisation iterations (paper: 3).
+    sigma_percentile : percentile of the distances taken as ``sigma^2`` (Wexler: 75).
+    seed : seed of the patch search; the result is deterministic for it.
+    patch_iterations : PatchMatch passes per regularisation iteration (the field carries over
+        between iterations). Default 2.
+    search_radius : random-search radius in pixels (default ``2 (2 radius + 1)``).
+    locality : displacement penalty, see above. Default 0.05.
+    samples : random-search tries per radius (see :func:`relume.patches.patchmatch`).
+    tile : tile size of the search.
+
+    Returns
+    -------
+    (H, W, C) float32, equal to ``estimate`` outside ``uncertain``.
+    """
+    estimate = np.ascontiguousarray(np.asarray(estimate, dtype=np.float32))
+    uncertain = np.asarray(uncertain, dtype=bool)
+    sources = np.ascontiguousarray(np.asarray(diffuse_neighbours, dtype=np.float32))
+    if sources.ndim == 3:
+        sources = sources[None]
+    if not uncertain.any() or len(sources) == 0 or iterations <= 0:
+        return estimate.copy()
+    h, w = uncertain.shape
+    size = 2 * radius + 1
+    if search_radius is None:
+        search_radius = 2 * size
+    centres = binary_dilation(uncertain, np.ones((size, size), bool))
+    mean_sq = float(np.mean(np.square(estimate[uncertain]))) + 1e-12
+    per_px2 = locality * mean_sq / max(radius, 1) ** 2
+    pad = radius + int(search_radius)
+    boxes = list(_tiles(centres, tile, pad))
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.int32)
+    index = np.where(centres, 0, -1).astype(np.int32)
+    ys = np.where(centres, yy, -1).astype(np.int32)
+    xs = np.where(centres, xx, -1).astype(np.int32)
+    current = estimate
+    for it in range(int(iterations)):
+        dist = np.full((h, w), np.inf, np.float32)
+        scale = np.ones((h, w), np.float32)
+        for t, (core, box) in enumerate(boxes):
+            nnf = _search_tile(current, sources, centres, core, box, index, ys, xs, radius,
+                               patch_iterations, per_px2, search_radius, samples,
+                               seed + 7919 * it + t)
+            sel = nnf.matched
+            oy, ox = box[0].start, box[1].start
+            for full, part in ((index, nnf.index), (dist, nnf.distance), (scale, nnf.scale)):
+                full[box][sel] = part[sel]
+            ys[box][sel] = nnf.y[sel] + oy
+            xs[box][sel] = nnf.x[sel] + ox
+        field = NNF(index=index, y=ys, x=xs, distance=dist, scale=scale)
+        current, _ = vote(field, sources, current, uncertain, radius, sigma_percentile)
+    out = estimate.copy()
+    out[uncertain] = current[uncertain]
+    return out
+
+
+def _search_tile(current, sources, centres, core, box, index, ys, xs, radius, iterations,
+                 per_px2, search_radius, samples, seed) -> NNF:
+    """PatchMatch of the centres in one tile core, within the tile's padded box."""
+    oy, ox = box[0].start, box[1].start
+    target = current[box]
+    bh, bw = target.shape[:2]
+    mask = np.zeros((bh, bw), bool)
+    mask[core[0].start - oy:core[0].stop - oy, core[1].start - ox:core[1].stop - ox] = True
+    mask &= centres[box]
+    init = NNF(index=index[box].copy(), y=ys[box] - oy, x=xs[box] - ox,
+               distance=np.zeros((bh, bw), np.float32), scale=np.ones((bh, bw), np.float32))
+    return patchmatch(target, sources[:, box[0], box[1]], radius=radius,
+                      iterations=iterations, target_mask=mask, locality=per_px2 * bh * bw,
+                      scale_invariant=True, search_radius=int(search_radius), seed=seed,
+                      init=init, samples=samples)
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole of section 6 for one target
+# ---------------------------------------------------------------------------------------------
+
+def prior_sources(maps, index: int, count: int = 6) -> np.ndarray:
+    """Measured directions whose ``D`` serve as image-based priors for target ``index``
+    (paper 6.2: "using only input images for neighbouring light conditions is sufficient"):
+    the corners of its triangle (largest weight first), then the nearest other measured
+    directions, ``count`` in all."""
+    n = maps.n_measured
+    tri, w = maps.triangle[index], maps.weights[index]
+    order = np.argsort(-w)
+    first = [int(tri[i]) for i in order if w[i] > DROP_BELOW]
+    _, near = nearest_directions(maps.directions[:n], maps.directions[index], min(n, count + 3))
+    chosen = list(dict.fromkeys(first + [int(j) for j in near[0]]))
+    return np.asarray(chosen[:max(count, len(first))], dtype=np.int64)
+
+
+def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
+               priors: bool = True, neighbours: int = 10, sbar_k: np.ndarray | None = None,
+               prior_count: int = 6, reconstruct_options: dict | None = None,
+               regularise_options: dict | None = None) -> tuple[np.ndarray, dict]:
+    """Synthesise the image of direction ``index`` of the upsampled set (paper section 6).
+
+    ``R_reco`` from the shadow maps (:func:`reconstruct`, with the target's measured triangle
+    and weights from ``maps``), regularised with image-based priors on its uncertain pixels if
+    ``priors`` (:func:`regularise`, sources from :func:`prior_sources`), plus the warped
+    highlight layer ``H_k = maps.highlight[index]``.
+
+    Parameters
+    ----------
+    index : the target, an index into ``maps.directions`` (a measured index reproduces its
+        own ``D + H`` up to the blurring of ``Sbar``).
+    maps : relume.upsampling.UpsampledMaps.
+    diffuse : (n, H, W, C) highlight-free measured images ``D``.
+    sbar_measured : (n, H, W) from :func:`measured_blurred_shadows`.
+    priors : run the regularisation of paper 6.2.
+    neighbours : directions averaged into ``Sbar_k`` (paper: 10).
+    sbar_k : optional precomputed ``Sbar_k``.
+    prior_count : number of neighbouring measured images used as priors.
+    reconstruct_options, regularise_options : extra keyword arguments.
+
+    Returns
+    -------
+    image (H, W, C) float32 and stats: ``extrapolated`` and ``regularised`` (shares of the
+    pixels), ``fallback`` (share that needed the fit but had too few samples).
+    """
+    if sbar_k is None:
+        sbar_k = blurred_shadow(maps, int(index), neighbours)
+    n = maps.n_measured
+    reco = reconstruct(maps.directions[index], maps.triangle[index], maps.weights[index],
+                       sbar_k, sbar_measured, diffuse, maps.directions[:n],
+                       **(reconstruct_options or {}))
+    image = reco.image
+    regularised = 0.0
+    if priors and reco.uncertain.any():
+        sources = diffuse[prior_sources(maps, index, prior_count)]
+        image = regularise(image, reco.uncertain, sources, **(regularise_options or {}))
+        regularised = float(reco.uncertain.mean())
+    image = image + maps.highlight[index]
+    stats = {"extrapolated": float(reco.extrapolated.mean()), "regularised": regularised,
+             "fallback": float(reco.fallback.mean())}
+    return image.astype(np.float32), stats
