@@ -16,6 +16,11 @@ For a target direction ``k`` of the upsampled set the image is made in three ste
 3. **Highlights**: the warped highlight layer ``H_k`` of the upsampled maps is added
    (:func:`synthesise`).
 
+The 10 of the blur is the paper's number for its density (two subdivision levels, ~15
+upsampled directions per measured one): it covers about two thirds of a measured triangle.
+With one level (~4 per measured direction) the same extent is ~3 neighbours; 10 then blurs
+over 2-3 measured spacings and loses most of the benefit (measured on the analytic scene).
+
 Everything is per image, arrays in and arrays out; the per-pixel work (the SH fits) is a numba
 kernel over the pixels that need it, the patch search is :mod:`relume.patches`.
 """
@@ -25,7 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 
@@ -42,6 +47,8 @@ __all__ = [
     "prior_sources",
     "reconstruct",
     "regularise",
+    "SynthesisStats",
+    "sh_extrapolate",
     "synthesise",
 ]
 
@@ -187,103 +194,158 @@ def _solve4(a, b, out):  # pragma: no cover - numba
 
 
 @njit(cache=True)
-def _sh_fit_kernel(pixels, cand, basis, basis_k, diffuse, sbar, lit_state, min_weight,
+def _weighted_median(x, weights, n, order):  # pragma: no cover - numba
+    """Weighted median of ``x[:n]`` (insertion sort of indices into ``order``; n ~ 20)."""
+    total = 0.0
+    for i in range(n):
+        total += weights[i]
+        j = i - 1
+        while j >= 0 and x[order[j]] > x[i]:
+            order[j + 1] = order[j]
+            j -= 1
+        order[j + 1] = i
+    acc = 0.0
+    for i in range(n):
+        acc += weights[order[i]]
+        if acc >= 0.5 * total:
+            return x[order[i]]
+    return x[order[n - 1]]
+
+
+@njit(cache=True)
+def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min_weight,
+               min_samples, iterations, robust, lum, max_gain, out, yy, vv, prior, rw, resid,
+               order, a, b, coef, top):  # pragma: no cover - numba
+    """The fit of one pixel ``p`` (see :func:`_sh_fit_kernel`); returns the code, writes
+    ``out`` (C,). The other arguments after ``max_gain`` are scratch buffers."""
+    n_cand = cand.shape[0]
+    channels = diffuse.shape[2]
+    count = 0
+    for j in range(n_cand):             # select and gather the samples seen in the state
+        s = sbar[cand[j], p]
+        w = s if lit_state else 1.0 - s
+        if w > min_weight:
+            for u in range(4):
+                yy[count, u] = basis[j, u]
+            for c in range(channels):
+                vv[count, c] = diffuse[cand[j], p, c]
+            prior[count] = w * proximity[j]
+            rw[count] = 1.0
+            count += 1
+    if count == 0:
+        return 0
+    if count < min_samples:             # too few for 4 coefficients: band 0 only (a constant)
+        total = 0.0
+        for i in range(count):
+            total += prior[i]
+        for c in range(channels):
+            v = 0.0
+            for i in range(count):
+                v += prior[i] * vv[i, c]
+            out[c] = max(v / total, 0.0)
+        return 1
+    mean_lum = 0.0
+    for c in range(channels):
+        top[c] = 0.0
+    for i in range(count):
+        v = 0.0
+        for c in range(channels):
+            top[c] = max(top[c], vv[i, c])
+            v += lum[c] * vv[i, c]
+        mean_lum += abs(v)
+    floor = 1e-3 * mean_lum / count + 1e-9      # robust scale floor: exact data has MAD 0
+    solved = False
+    for it in range(iterations + 1):
+        a[:, :] = 0.0
+        b[:, :] = 0.0
+        effective = 0
+        for i in range(count):
+            w = prior[i] * rw[i]
+            if w <= 0.0:
+                continue
+            effective += 1
+            for u in range(4):
+                yu = yy[i, u] * w
+                for v in range(4):
+                    a[u, v] += yu * yy[i, v]
+                for c in range(channels):
+                    b[u, c] += yu * vv[i, c]
+        if effective < 4:
+            break
+        ridge = 1e-9 * (a[0, 0] + 1e-30)    # tiny ridge: a nearly planar set stays solvable
+        for u in range(4):
+            a[u, u] += ridge
+        if not _solve4(a, b, coef):
+            break
+        solved = True
+        if it == iterations or robust == 2:
+            break
+        for i in range(count):          # luminance residuals -> weights shared by channels
+            r = 0.0
+            for c in range(channels):
+                pred = 0.0
+                for u in range(4):
+                    pred += yy[i, u] * coef[u, c]
+                r += lum[c] * (vv[i, c] - pred)
+            resid[i] = abs(r)
+        sigma = max(1.4826 * _weighted_median(resid, prior, count, order), floor)
+        tukey = robust == 1 and it > 0  # Tukey after one Huber step (it needs a good start)
+        for i in range(count):
+            r = resid[i]
+            if tukey:
+                t = r / (_TUKEY_C * sigma)
+                rw[i] = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
+            else:
+                lim = _HUBER_K * sigma
+                rw[i] = 1.0 if r <= lim else lim / r
+    if not solved:
+        return 0
+    for c in range(channels):
+        v = 0.0
+        for u in range(4):
+            v += basis_k[u] * coef[u, c]
+        out[c] = min(max(v, 0.0), max_gain * top[c])
+    return 2
+
+
+_CHUNK = 512  # pixels per parallel work item of the SH fit
+
+
+@njit(cache=True, parallel=True)
+def _sh_fit_kernel(pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min_weight,
                    min_samples, iterations, robust, lum, max_gain, values,
                    ok):  # pragma: no cover - numba
     """Per pixel of ``pixels``: robust weighted least squares of the 4 two-band SH
     coefficients to the samples ``cand`` seen in the wanted state, evaluated at ``k``.
 
     diffuse (n, P, C), sbar (n, P); basis (J, 4) SH of the candidate directions, basis_k (4,).
-    Writes values (Q, C) and ok (Q,).
+    Writes values (Q, C) and ok (Q,): 2 = two-band fit, 1 = fewer than ``min_samples``
+    samples, their weighted mean (band 0 only), 0 = no sample or a singular system. Chunks of
+    pixels run in parallel, each with its own scratch buffers.
     """
     n_cand = cand.shape[0]
     channels = diffuse.shape[2]
-    sel = np.empty(n_cand, np.int64)
-    prior = np.empty(n_cand)
-    rw = np.empty(n_cand)
-    resid = np.empty(n_cand)
-    a = np.empty((4, 4))
-    b = np.empty((4, channels))
-    coef = np.zeros((4, channels))
-    for q in range(pixels.shape[0]):
-        p = pixels[q]
-        count = 0
-        for j in range(n_cand):
-            s = sbar[cand[j], p]
-            w = s if lit_state else 1.0 - s
-            if w > min_weight:
-                sel[count] = j
-                prior[count] = w
-                rw[count] = 1.0
-                count += 1
-        ok[q] = False
-        if count < min_samples:
-            continue
-        top = np.zeros(channels)
-        mean_lum = 0.0
-        for i in range(count):
-            v = 0.0
-            for c in range(channels):
-                x = diffuse[cand[sel[i]], p, c]
-                top[c] = max(top[c], x)
-                v += lum[c] * x
-            mean_lum += abs(v)
-        mean_lum /= count
-        floor = 1e-3 * mean_lum + 1e-9      # robust scale floor: exact data has MAD 0
-        solved = False
-        for it in range(iterations + 1):
-            a[:, :] = 0.0
-            b[:, :] = 0.0
-            effective = 0
-            for i in range(count):
-                w = prior[i] * rw[i]
-                if w <= 0.0:
-                    continue
-                effective += 1
-                j = sel[i]
-                for u in range(4):
-                    yu = basis[j, u] * w
-                    for v in range(4):
-                        a[u, v] += yu * basis[j, v]
-                    for c in range(channels):
-                        b[u, c] += yu * diffuse[cand[j], p, c]
-            if effective < 4:
-                break
-            for u in range(4):          # tiny ridge: keeps a nearly planar sample set solvable
-                a[u, u] += 1e-9 * (a[0, 0] + 1e-30)
-            if not _solve4(a, b, coef):
-                break
-            solved = True
-            if it == iterations or robust == 2:
-                break
-            # luminance residuals -> robust weights shared by all channels
-            for i in range(count):
-                j = sel[i]
-                r = 0.0
+    n_chunks = (pixels.shape[0] + _CHUNK - 1) // _CHUNK
+    for chunk in prange(n_chunks):
+        yy = np.empty((n_cand, 4))
+        vv = np.empty((n_cand, channels))
+        prior = np.empty(n_cand)
+        rw = np.empty(n_cand)
+        resid = np.empty(n_cand)
+        order = np.empty(n_cand, np.int64)
+        a = np.empty((4, 4))
+        b = np.empty((4, channels))
+        coef = np.zeros((4, channels))
+        top = np.empty(channels)
+        out = np.zeros(channels)
+        for q in range(chunk * _CHUNK, min((chunk + 1) * _CHUNK, pixels.shape[0])):
+            code = _fit_pixel(pixels[q], cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
+                              min_weight, min_samples, iterations, robust, lum, max_gain, out,
+                              yy, vv, prior, rw, resid, order, a, b, coef, top)
+            ok[q] = code
+            if code > 0:
                 for c in range(channels):
-                    pred = 0.0
-                    for u in range(4):
-                        pred += basis[j, u] * coef[u, c]
-                    r += lum[c] * (diffuse[cand[j], p, c] - pred)
-                resid[i] = abs(r)
-            sigma = max(1.4826 * np.median(resid[:count]), floor)
-            tukey = robust == 1 and it > 0      # Tukey after one Huber step (needs a good start)
-            for i in range(count):
-                r = resid[i]
-                if tukey:
-                    t = r / (_TUKEY_C * sigma)
-                    rw[i] = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
-                else:
-                    lim = _HUBER_K * sigma
-                    rw[i] = 1.0 if r <= lim else lim / r
-        if not solved:
-            continue
-        for c in range(channels):
-            v = 0.0
-            for u in range(4):
-                v += basis_k[u] * coef[u, c]
-            values[q, c] = min(max(v, 0.0), max_gain * top[c])
-        ok[q] = True
+                    values[q, c] = out[c]
 
 
 def _luminance_weights(channels: int) -> np.ndarray:
@@ -295,21 +357,28 @@ def _luminance_weights(channels: int) -> np.ndarray:
 def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarray,
                    sbar_measured: np.ndarray, measured_directions: np.ndarray, lit_state: bool,
                    sh_neighbours: int = 16, min_samples: int = 6, min_weight: float = 0.5,
-                   robust: str = "tukey", irls_iterations: int = 5, max_gain: float = 2.0
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   robust: str = "tukey", irls_iterations: int = 5, max_gain: float = 2.0,
+                   bandwidth: float | None = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Robust two-band SH extrapolation of one hypothesis at ``direction`` (paper 6.1 case 3).
 
     Sample selection (METHOD.md: "nearby measured directions observed in that state"): the
     ``sh_neighbours`` measured directions nearest to ``direction``; per pixel, sample ``j`` has
     the prior weight ``w_j = Sbar_j`` for the lit hypothesis and ``1 - Sbar_j`` for the
-    shadowed one, and only samples with ``w_j > min_weight`` enter the fit. The model is the
-    two-band real SH (4 coefficients: a constant and the three linear terms, which is exact
-    for a lit Lambertian point and for a constant shadowed one), fitted by weighted least
-    squares and then IRLS: residuals are taken on luminance, their scale is the MAD
-    (``1.4826 median |r|``, floored at 1e-3 of the mean sample luminance so exact data stays
-    solvable), and the robust weights, shared by all channels, are Huber's
-    (``k = 1.345``) or, for ``robust="tukey"``, one Huber step followed by Tukey's biweight
-    (``c = 4.685``, which rejects gross outliers such as misclassified samples completely).
+    shadowed one, and only samples with ``w_j > min_weight`` enter the fit, with the weight
+    ``w_j exp(-(theta_j / theta_s)^2)``: ``theta_j`` is the angle to ``k`` and ``theta_s`` is
+    ``bandwidth`` times the angle of the ``min_samples``-th nearest candidate, so the fit stays
+    local whatever the light spacing (on the 50-light analytic test scene this gains ~0.4 dB
+    at shadow boundaries over unweighted samples; ``bandwidth=None`` switches it off).
+
+    The model is the two-band real SH (4 coefficients: a constant and the three linear terms,
+    which is exact for a lit Lambertian point and for a constant shadowed one), fitted by
+    weighted least squares and then IRLS: residuals are taken on luminance, their scale is the
+    MAD (``1.4826`` times the weighted median of ``|r|``, floored at 1e-3 of the mean sample
+    luminance so that exact data stays solvable), and the robust weights, shared by all
+    channels (one 4x4 normal system per pixel and IRLS step, three right-hand sides), are
+    Huber's (``k = 1.345``) or, for ``robust="tukey"``, one Huber step followed by Tukey's
+    biweight (``c = 4.685``, which rejects gross outliers such as misclassified samples
+    completely).
 
     The value is clamped to ``[0, max_gain * max(sample)]`` per channel: radiance is never
     negative, and the cap stops a badly conditioned extrapolation from running away.
@@ -328,24 +397,35 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
     robust : "tukey" (default), "huber" or "none".
     irls_iterations : IRLS re-weighting steps after the first solve (default 5).
     max_gain : upper clamp relative to the brightest selected sample (default 2).
+    bandwidth : angular fall-off of the sample weights, see above (default 1; None: none).
+
+    With fewer than ``min_samples`` (but at least one) selected samples only band 0 is fitted:
+    the prior-weighted mean of the samples.
 
     Returns
     -------
-    values (Q, C) float32 and ok (Q,) bool (False: too few samples or singular; value 0).
+    values (Q, C) float32 and code (Q,) int8: 2 two-band fit, 1 band-0 fit (too few samples),
+    0 nothing (no sample in that state, or a singular system; value 0).
     """
     if robust not in _ROBUST:
         raise ValueError(f"robust must be one of {sorted(_ROBUST)}, got {robust!r}")
     n, h, w, c = diffuse.shape
     pixels = np.ascontiguousarray(pixels, dtype=np.int64)
     values = np.zeros((len(pixels), c), dtype=np.float64)
-    ok = np.zeros(len(pixels), dtype=np.bool_)
+    ok = np.zeros(len(pixels), dtype=np.int8)
     if len(pixels) == 0:
         return values.astype(np.float32), ok
-    _, cand = nearest_directions(measured_directions, direction, min(int(sh_neighbours), n))
+    angles, cand = nearest_directions(measured_directions, direction, min(int(sh_neighbours), n))
     cand = np.ascontiguousarray(cand[0], dtype=np.int64)
+    angles = angles[0]
+    if bandwidth is None:
+        proximity = np.ones(len(cand))
+    else:
+        scale = bandwidth * max(angles[min(int(min_samples), len(angles)) - 1], 1e-6)
+        proximity = np.exp(-(angles / scale) ** 2)
     basis = np.ascontiguousarray(real_sh(measured_directions[cand], 2))
     basis_k = np.ascontiguousarray(real_sh(direction, 2)[0])
-    _sh_fit_kernel(pixels, cand, basis, basis_k, diffuse.reshape(n, h * w, c),
+    _sh_fit_kernel(pixels, cand, basis, basis_k, proximity, diffuse.reshape(n, h * w, c),
                    sbar_measured.reshape(n, h * w), bool(lit_state), float(min_weight),
                    int(min_samples), int(irls_iterations), _ROBUST[robust],
                    _luminance_weights(c), float(max_gain), values, ok)
@@ -388,23 +468,48 @@ def _interpolate(diffuse: np.ndarray, corners: np.ndarray, weights: np.ndarray) 
     return out
 
 
+def _restricted(diffuse, corners, weights, sbar_c, lit_state, min_weight):
+    """Barycentric interpolation over the corners observed in the state only (their Sbar
+    above ``min_weight`` for lit, below ``1 - min_weight`` for shadowed), weights renormalised;
+    returns the image and where at least one corner qualifies."""
+    in_state = sbar_c > min_weight if lit_state else sbar_c < 1.0 - min_weight
+    wk = weights[:, None, None] * in_state
+    total = wk.sum(axis=0)
+    has = total > 0
+    wk = np.divide(wk, total, out=np.zeros_like(wk), where=has).astype(np.float32)
+    image = np.einsum("khw,khwc->hwc", wk, diffuse[corners])
+    return image, has
+
+
 def _hypothesis(lit_state: bool, needed: np.ndarray, reliable: np.ndarray, interp: np.ndarray,
-                direction, diffuse, sbar_measured, measured_directions, fit_options):
-    """One hypothesis (paper 6.1 cases 1-3): interpolation where the corners reliably agree
-    with the state, the SH fit elsewhere. Returns the part and the (H, W) masks of the pixels
-    that have a value (``done``) and of those that came from the fit (``extrapolated``)."""
+                corners, weights, sbar_c, direction, diffuse, sbar_measured,
+                measured_directions, fit_options):
+    """One hypothesis (paper 6.1 cases 1-3) where it is ``needed``: interpolation where the
+    corners reliably agree with the state, else the two-band SH fit; where the fit has too few
+    samples, the interpolation over the corners seen in that state, else the band-0 fit.
+
+    Returns the part, and (H, W) masks of the pixels that have a value (``done``), that came
+    from a fit (``extrapolated``) and that lacked samples for the two-band fit (``short``)."""
     part = np.zeros_like(interp)
     direct = needed & reliable
     part[direct] = interp[direct]
     todo = np.flatnonzero(needed & ~reliable)
-    values, ok = sh_extrapolate(direction, todo, diffuse, sbar_measured, measured_directions,
-                                lit_state, **fit_options)
-    flat = part.reshape(-1, part.shape[-1])
-    flat[todo[ok]] = values[ok]
-    extrapolated = np.zeros(needed.size, dtype=bool)
-    extrapolated[todo[ok]] = True
-    extrapolated = extrapolated.reshape(needed.shape)
-    return part, direct | extrapolated, extrapolated
+    values, code = sh_extrapolate(direction, todo, diffuse, sbar_measured, measured_directions,
+                                  lit_state, **fit_options)
+    fitted = np.zeros_like(interp)
+    fitted.reshape(-1, fitted.shape[-1])[todo] = values
+    fit_code = np.zeros(needed.shape, dtype=np.int8)
+    fit_code.reshape(-1)[todo] = code
+    two_band = fit_code == 2
+    short = needed & ~reliable & ~two_band
+    restricted, has = _restricted(diffuse, corners, weights, sbar_c, lit_state,
+                                  fit_options["min_weight"])
+    use_corners = short & has
+    band0 = short & ~has & (fit_code == 1)
+    part[two_band] = fitted[two_band]
+    part[use_corners] = restricted[use_corners]
+    part[band0] = fitted[band0]
+    return part, direct | two_band | use_corners | band0, two_band | band0, short
 
 
 def _fall_back(part, missing, other, other_done, interp) -> None:
@@ -422,7 +527,7 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
                 sbar_k: np.ndarray, sbar_measured: np.ndarray, diffuse: np.ndarray,
                 measured_directions: np.ndarray, sh_neighbours: int = 16, min_samples: int = 6,
                 min_weight: float = 0.5, robust: str = "tukey", irls_iterations: int = 5,
-                max_gain: float = 2.0) -> Reconstruction:
+                max_gain: float = 2.0, bandwidth: float | None = 1.0) -> Reconstruction:
     """Reconstruction based on shadow maps, ``R_reco`` (paper 6.1; METHOD.md "Synthesis").
 
     Per pixel and per hypothesis (lit, shadowed), computed only where it has weight
@@ -447,8 +552,8 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     sbar_measured : (n, H, W) blurred shadow maps of the measured directions.
     diffuse : (n, H, W, C) highlight-free measured images ``D``.
     measured_directions : (n, 3).
-    sh_neighbours, min_samples, min_weight, robust, irls_iterations, max_gain :
-        the SH fit, see :func:`sh_extrapolate` (defaults 16, 6, 0.5, "tukey", 5, 2).
+    sh_neighbours, min_samples, min_weight, robust, irls_iterations, max_gain, bandwidth :
+        the SH fit, see :func:`sh_extrapolate` (defaults 16, 6, 0.5, "tukey", 5, 2, 1).
 
     Returns
     -------
@@ -470,15 +575,15 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     sbar_c = sbar_measured[corners]
     fit_options = dict(sh_neighbours=sh_neighbours, min_samples=min_samples,
                        min_weight=min_weight, robust=robust, irls_iterations=irls_iterations,
-                       max_gain=max_gain)
+                       max_gain=max_gain, bandwidth=bandwidth)
     direction = normalize(np.asarray(direction, dtype=np.float64))
     common = (direction, diffuse, sbar_measured, measured_directions, fit_options)
     need_lit, need_sh = sbar_k > 0, sbar_k < 1
-    lit_part, done_lit, ext_lit = _hypothesis(True, need_lit, np.all(sbar_c >= 1.0, axis=0),
-                                              interp, *common)
-    shadow_part, done_sh, ext_sh = _hypothesis(False, need_sh, np.all(sbar_c <= 0.0, axis=0),
-                                               interp, *common)
-    fallback = (need_lit & ~done_lit) | (need_sh & ~done_sh)
+    lit_part, done_lit, ext_lit, short_lit = _hypothesis(
+        True, need_lit, np.all(sbar_c >= 1.0, axis=0), interp, corners, w, sbar_c, *common)
+    shadow_part, done_sh, ext_sh, short_sh = _hypothesis(
+        False, need_sh, np.all(sbar_c <= 0.0, axis=0), interp, corners, w, sbar_c, *common)
+    fallback = short_lit | short_sh
     _fall_back(lit_part, need_lit & ~done_lit, shadow_part, done_sh, interp)
     _fall_back(shadow_part, need_sh & ~done_sh, lit_part, done_lit, interp)
     s = sbar_k[..., None]
@@ -508,8 +613,8 @@ def _tiles(centres: np.ndarray, tile: int, pad: int):
 
 
 def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: np.ndarray,
-               radius: int = 3, iterations: int = 3, sigma_percentile: float = 75.0,
-               seed: int = 0, patch_iterations: int = 2, search_radius: int | None = None,
+               radius: int = 3, iterations: int = 3, sigma_percentile: float = 5.0,
+               seed: int = 0, patch_iterations: int = 1, search_radius: int | None = None,
                locality: float = 0.05, samples: int = 1, tile: int = 64) -> np.ndarray:
     """Regularisation with image-based priors (paper 6.2; METHOD.md "Synthesis").
 
@@ -531,6 +636,11 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
     the uncertain pixels (so the term is independent of the image's exposure). Work is
     restricted to ``tile`` x ``tile`` tiles holding window centres, each searched within its
     own box padded by ``radius + search_radius``; the votes are cast once over the image.
+
+    ``sigma_percentile`` defaults to 5, not Wexler's 75: here the estimate is already close,
+    and with 75 the vote mixes in poorly matching windows and softens hard shadow edges
+    (analytic 50-light scene, shadow-boundary region: -0.5 dB against no priors at 75,
+    about -0.1 dB at 5).
 
     Parameters
     ----------
@@ -628,10 +738,20 @@ def prior_sources(maps, index: int, count: int = 6) -> np.ndarray:
     return np.asarray(chosen[:max(count, len(first))], dtype=np.int64)
 
 
+@dataclass(frozen=True)
+class SynthesisStats:
+    """What :func:`synthesise` did to one image: shares of its pixels."""
+
+    extrapolated_share: float   #: a hypothesis with weight came from the SH fit
+    regularised_share: float    #: regularised with image-based priors (0 without priors)
+    fallback_share: float       #: too few samples for the two-band fit
+
+
 def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
-               priors: bool = True, neighbours: int = 10, sbar_k: np.ndarray | None = None,
-               prior_count: int = 6, reconstruct_options: dict | None = None,
-               regularise_options: dict | None = None) -> tuple[np.ndarray, dict]:
+               priors: bool = True, neighbours: int | None = None,
+               sbar_k: np.ndarray | None = None, prior_count: int = 6, config=None,
+               reconstruct_options: dict | None = None,
+               regularise_options: dict | None = None) -> tuple[np.ndarray, SynthesisStats]:
     """Synthesise the image of direction ``index`` of the upsampled set (paper section 6).
 
     ``R_reco`` from the shadow maps (:func:`reconstruct`, with the target's measured triangle
@@ -645,18 +765,28 @@ def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
         own ``D + H`` up to the blurring of ``Sbar``).
     maps : relume.upsampling.UpsampledMaps.
     diffuse : (n, H, W, C) highlight-free measured images ``D``.
-    sbar_measured : (n, H, W) from :func:`measured_blurred_shadows`.
+    sbar_measured : (n, H, W) from :func:`measured_blurred_shadows` (with the same
+        ``neighbours``).
     priors : run the regularisation of paper 6.2.
-    neighbours : directions averaged into ``Sbar_k`` (paper: 10).
+    neighbours : directions averaged into ``Sbar_k``; default ``config.shadow_blur_neighbours``
+        (the paper's 10).
     sbar_k : optional precomputed ``Sbar_k``.
     prior_count : number of neighbouring measured images used as priors.
-    reconstruct_options, regularise_options : extra keyword arguments.
+    config : relume.config.Config (defaults when None): ``shadow_blur_neighbours``,
+        ``prior_window_radius``, ``prior_iterations`` and ``seed`` (the patch search of
+        target ``index`` uses ``seed + index``, so every image is reproducible on its own).
+    reconstruct_options, regularise_options : extra keyword arguments of :func:`reconstruct`
+        and :func:`regularise` (they override the configuration).
 
     Returns
     -------
-    image (H, W, C) float32 and stats: ``extrapolated`` and ``regularised`` (shares of the
-    pixels), ``fallback`` (share that needed the fit but had too few samples).
+    image (H, W, C) float32 and its :class:`SynthesisStats`.
     """
+    from relume.config import Config
+
+    config = config or Config()
+    if neighbours is None:
+        neighbours = config.shadow_blur_neighbours
     if sbar_k is None:
         sbar_k = blurred_shadow(maps, int(index), neighbours)
     n = maps.n_measured
@@ -667,9 +797,13 @@ def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
     regularised = 0.0
     if priors and reco.uncertain.any():
         sources = diffuse[prior_sources(maps, index, prior_count)]
-        image = regularise(image, reco.uncertain, sources, **(regularise_options or {}))
+        options = dict(radius=config.prior_window_radius, iterations=config.prior_iterations,
+                       seed=int(config.seed) + int(index))
+        options.update(regularise_options or {})
+        image = regularise(image, reco.uncertain, sources, **options)
         regularised = float(reco.uncertain.mean())
     image = image + maps.highlight[index]
-    stats = {"extrapolated": float(reco.extrapolated.mean()), "regularised": regularised,
-             "fallback": float(reco.fallback.mean())}
+    stats = SynthesisStats(extrapolated_share=float(reco.extrapolated.mean()),
+                           regularised_share=regularised,
+                           fallback_share=float(reco.fallback.mean()))
     return image.astype(np.float32), stats
