@@ -4,8 +4,15 @@ Load a capture, relight it with classic models or with the upsampled field, and 
 method against held-out light directions.
 """
 
-from relume.errors import CaptureError, ModelError
-from relume.field import ReflectanceField
+import os
+
+# The pipeline forks worker processes after numba's parallel kernels have run; GNU OpenMP, the
+# default threading layer where it is installed, aborts on that. numba's own workqueue layer is
+# fork-safe, and with 2 cores it loses nothing.
+os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+
+from relume.errors import CaptureError, ModelError  # noqa: E402
+from relume.field import ReflectanceField  # noqa: E402
 
 __version__ = "0.1.0"
 
