@@ -7,7 +7,7 @@ later issues quote (Multi/Object1 materials 1,5,9; Multi/Object2 materials 3,7; 
 materials 2,6).
 
     python benchmarks/synthrti.py [--methods nearest,linear,...] [--cases Multi/Object1]
-                                  [--json out/synthrti.json] [--jobs 2]
+                                  [--json out/synthrti.json] [--jobs 1] [--public]
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ PUBLIC_SEVEN = ("Multi/Object1/material1", "Multi/Object1/material5", "Multi/Obj
                 "Multi/Object2/material3", "Multi/Object2/material7",
                 "Single/Object1/material2", "Single/Object1/material6")
 METRICS = ("psnr", "ssim", "psnr_linear", "flip", "psnr_highlights", "psnr_shadow_edges")
+EXTRA = ("extrapolated_share", "regularised_share")
 
 
 def find_cases(data: Path, pattern: str | None) -> list[str]:
@@ -95,10 +96,12 @@ def _fmt(value) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--methods", default="nearest,linear,ptm,hsh2,hsh3,rbf")
+    parser.add_argument("--methods", default="nearest,linear,ptm,hsh2,hsh3,rbf,superres-nopriors,superres")
     parser.add_argument("--cases", default=None, help="only cases whose name contains this")
+    parser.add_argument("--public", action="store_true", help="only the seven public cases")
     parser.add_argument("--json", default=None, help="write all reports as JSON")
-    parser.add_argument("--jobs", type=int, default=2, help="cases evaluated in parallel")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="cases evaluated in parallel (superres already uses every core)")
     parser.add_argument("--data", default=str(DATA))
     args = parser.parse_args(argv)
     data = Path(args.data)
@@ -107,15 +110,22 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     methods = [m for m in args.methods.split(",") if m]
     cases = find_cases(data, args.cases)
+    if args.public:
+        cases = [c for c in cases if c in PUBLIC_SEVEN]
     if not cases:
         print(f"error: no case matches {args.cases!r} in {data}", file=sys.stderr)
         return 2
     start = time.perf_counter()
     reports = {}
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        for case, report, seconds in pool.map(run_case, cases, [methods] * len(cases), [data] * len(cases)):
-            reports[case] = report
-            print(f"  {case:<28} {seconds:6.1f} s", file=sys.stderr)
+    arguments = (cases, [methods] * len(cases), [data] * len(cases))
+    if args.jobs <= 1:
+        results = map(run_case, *arguments)
+    else:
+        pool = ProcessPoolExecutor(max_workers=args.jobs)
+        results = pool.map(run_case, *arguments)
+    for case, report, seconds in results:
+        reports[case] = report
+        print(f"  {case:<28} {seconds:6.1f} s", file=sys.stderr, flush=True)
     reports = dict(sorted(reports.items()))
     for method in methods:
         print(format_case_table(method, reports))
