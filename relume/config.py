@@ -23,6 +23,8 @@ class Config:
     f_lit : region-growing factor for lights ~10 deg apart (paper: 0.66-0.9; METHOD.md: 0.75).
     f_lit_spacing_deg : the light spacing ``f_lit`` was tuned for; the test uses
         ``f_lit ** (angle / f_lit_spacing_deg)``.
+    shadow_cosine_prior : scale the region-growing test by the matte falloff towards the horizon
+        (our addition to METHOD.md; see :func:`relume.segmentation.light_graph`).
     shadow_blur_neighbours : directions averaged into the blurred shadow maps (paper: 10).
     levels : subdivision rounds of the light mesh (paper: 2, 230 -> ~3500).
     prior_window_radius : radius L of the image-prior windows (7x7 windows: 3).
@@ -35,6 +37,7 @@ class Config:
     highlight_dilation: int = 5
     f_lit: float = 0.75
     f_lit_spacing_deg: float = 10.0
+    shadow_cosine_prior: bool = True
     shadow_blur_neighbours: int = 10
     levels: int = 2
     prior_window_radius: int = 3

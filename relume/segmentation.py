@@ -150,9 +150,17 @@ class LightGraph:
 
 
 def light_graph(directions: np.ndarray, f_lit: float = 0.75, spacing_deg: float = 10.0,
-                full_sphere: bool = False) -> LightGraph:
+                full_sphere: bool = False, cosine_prior: bool = True) -> LightGraph:
     """The graph of neighbouring light directions (the triangulation's edges; METHOD.md) with the
     region-growing factor ``f_lit ** (angle / spacing_deg)`` on every edge (paper section 4.2).
+
+    ``cosine_prior`` (our addition, on by default for domes): the factor of the edge from a lit
+    light ``j`` to a neighbour ``i`` nearer the horizon is also multiplied by ``z_i / z_j``, the
+    brightness ratio of a matte surface facing the camera. Without it the angle-scaled test of
+    METHOD.md labels the lowest ring of a matte plane as shadow (measured: 100 % of the plane at
+    10 deg on a SynthRTI-like dome, since sin 10 / sin 30 = 0.35 < 0.75 ** 2.05 = 0.55), and the
+    synthesis then extrapolates every grazing direction from wrong labels. Cast shadows (a drop
+    to the ambient level) are still found. Light stages (``full_sphere``) keep METHOD.md's rule.
 
     Parameters
     ----------
@@ -160,6 +168,7 @@ def light_graph(directions: np.ndarray, f_lit: float = 0.75, spacing_deg: float 
     f_lit : growth factor for lights ``spacing_deg`` apart (paper: 0.66-0.9; METHOD.md: 0.75).
     spacing_deg : the light spacing ``f_lit`` was tuned for (paper: ~10 deg).
     full_sphere : triangulate as a light stage (plain hull) instead of a dome.
+    cosine_prior : scale the factor by the matte falloff towards the horizon (see above).
     """
     tri = triangulate(directions, full_sphere=full_sphere)
     adjacency = neighbours(tri)
@@ -168,8 +177,11 @@ def light_graph(directions: np.ndarray, f_lit: float = 0.75, spacing_deg: float 
     indices = np.concatenate(adjacency).astype(np.int64)
     source = np.repeat(np.arange(tri.n), np.diff(indptr))
     angle = np.degrees(angle_between(tri.vertices[source], tri.vertices[indices]))
-    factors = np.power(float(f_lit), angle / float(spacing_deg)).astype(np.float32)
-    return LightGraph(indptr, indices, factors)
+    factors = np.power(float(f_lit), angle / float(spacing_deg))
+    if cosine_prior and not full_sphere:
+        z = np.maximum(tri.vertices[:, 2], 1e-3)
+        factors = factors * np.minimum(z[indices] / z[source], 1.0)
+    return LightGraph(indptr, indices, factors.astype(np.float32))
 
 
 def smoothed_luminance(images: np.ndarray, sigma: float = 1.0) -> np.ndarray:
@@ -278,7 +290,7 @@ def grow_lit(seeds: np.ndarray, lum: np.ndarray, graph: LightGraph,
 def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = 0.75,
                 spacing_deg: float = 10.0, quantile: float = REFERENCE_QUANTILE,
                 presmooth_sigma: float = 1.0, full_sphere: bool = False,
-                initial: np.ndarray | None = None) -> np.ndarray:
+                initial: np.ndarray | None = None, cosine_prior: bool = True) -> np.ndarray:
     """Binary shadow maps ``S_i`` of paper section 4.2 (METHOD.md, "Segmentation").
 
     Per pixel, region growing of the lit regions over the graph of neighbouring light
@@ -310,7 +322,7 @@ def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = 0.75
     seeds = shadow_seeds(lum, quantile)
     if initial is not None:
         seeds |= np.asarray(initial, dtype=bool)
-    graph = light_graph(directions, f_lit, spacing_deg, full_sphere)
+    graph = light_graph(directions, f_lit, spacing_deg, full_sphere, cosine_prior)
     return grow_lit(seeds, lum, graph)
 
 
@@ -521,5 +533,5 @@ def segment_field(field, config=None, workers: int = 1, progress: bool = False) 
                                              workers=workers, progress=progress)
     lit = shadow_maps(diffuse, field.directions, f_lit=config.f_lit,
                       spacing_deg=config.f_lit_spacing_deg, quantile=config.reference_quantile,
-                      full_sphere=field.full_sphere)
+                      full_sphere=field.full_sphere, cosine_prior=config.shadow_cosine_prior)
     return Segmentation(reference, masks, diffuse, highlight, lit)

@@ -56,6 +56,8 @@ __all__ = [
 _ROBUST = {"huber": 0, "tukey": 1, "none": 2}
 #: Tuning constants (95 % efficiency under Gaussian noise) of the Huber and Tukey weights.
 _HUBER_K = 1.345
+SLOPE_RIDGE = 1e-2      # relative ridge on degenerate band-1 SH coefficients (_fit_pixel)
+SPREAD_LIMIT = 0.02     # std of the sample directions (per axis) below which a slope is unknown
 _TUKEY_C = 4.685
 
 
@@ -272,9 +274,19 @@ def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min
                     b[u, c] += yu * vv[i, c]
         if effective < 4:
             break
-        ridge = 1e-9 * (a[0, 0] + 1e-30)    # tiny ridge: a nearly planar set stays solvable
-        for u in range(4):
-            a[u, u] += ridge
+        # ridge on the band-1 (slope) coefficients only: a well-spread sample set barely
+        # feels it, but a degenerate one (a single ring of lights: z constant) no longer
+        # extrapolates a wild slope across elevations; it falls back to the ring's level
+        # (applied per slope axis in proportion to how degenerate the samples are along it:
+        # their weighted variance in that coordinate against SPREAD_LIMIT ** 2; zero for any
+        # set that spreads, so exact SH data is still reproduced exactly)
+        a00 = a[0, 0] + 1e-30
+        for u in range(1, 4):
+            centred = a[u, u] - a[0, u] * a[0, u] / a00
+            variance = centred / a00 * (0.28209479 / 0.48860251) ** 2   # in direction units
+            degenerate = max(0.0, 1.0 - variance / (SPREAD_LIMIT * SPREAD_LIMIT))
+            a[u, u] += SLOPE_RIDGE * a00 * degenerate + 1e-9 * a00
+        a[0, 0] += 1e-9 * a00
         if not _solve4(a, b, coef):
             break
         solved = True
