@@ -142,3 +142,13 @@ def test_pack_unpack_round_trip():
     packed, shape = pack_shadow_maps(lit)
     assert packed.dtype == np.uint8 and packed.shape == (4, 5)
     np.testing.assert_array_equal(unpack_shadow_maps(packed, shape), lit)
+
+
+def test_cosine_prior_keeps_the_grazing_ring_of_a_matte_plane_lit(matte_rings):
+    """METHOD.md's angle-scaled test alone calls the whole 10 deg ring of a matte plane shadow
+    (sin 10 / sin 30 = 0.35 < 0.75 ** 2.05); the matte cosine prior keeps it lit."""
+    plain = shadow_maps(matte_rings.images, matte_rings.directions, cosine_prior=False)
+    prior = shadow_maps(matte_rings.images, matte_rings.directions)
+    grazing = np.degrees(np.arcsin(matte_rings.directions[:, 2])) < 15
+    assert (~plain[grazing]).mean() > 0.9
+    assert (~prior[grazing]).mean() < 0.02
