@@ -6,7 +6,7 @@ reuse), then renders a disc area light with the ``linear`` model on both fields 
 ``OUT/gilded_area_light.png``: the two renderings, a zoom on the gold halo, and the absolute
 difference.
 
-    python benchmarks/gilded_area_light.py [-o out] [--levels 2] [--radius 12] [--light 0.5,0.3,0.81]
+    python benchmarks/gilded_area_light.py [-o out] [--levels 2] [--radius 8] [--light X,Y,Z]
 """
 
 from __future__ import annotations
@@ -35,8 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-o", "--output", default=str(ROOT / "out"))
     parser.add_argument("--levels", type=int, default=2)
-    parser.add_argument("--radius", type=float, default=12.0)
-    parser.add_argument("--light", default="0.5,0.3,0.81")
+    parser.add_argument("--radius", type=float, default=8.0)
+    parser.add_argument("--light", default="0.36,0.01,0.93",
+                        help="disc centre (default: where the gold halo mirrors the light)")
+    parser.add_argument("--percentile", type=float, default=99.9,
+                        help="the percentile of the linear rendering mapped to 0.9 (one exposure)")
     parser.add_argument("--no-priors", action="store_true")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
@@ -60,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         images[label] = render_disc(fit(field, "linear"), centre, args.radius)
         print(f"{label}: area light rendered in {time.perf_counter() - start:.1f} s")
     (a_label, a), (b_label, b) = images.items()
-    scale = 0.8 / max(np.percentile(a, 99.5), 1e-6)  # one exposure for both
+    scale = 0.9 / max(np.percentile(a, args.percentile), 1e-6)  # one exposure for both
     diff = np.abs(to_srgb8(a * scale).astype(float) - to_srgb8(b * scale).astype(float)).mean(axis=-1)
     fig, axes = plt.subplots(2, 3, figsize=(13, 9))
     h, w = a.shape[:2]
