@@ -6,7 +6,6 @@ and a figure of the test light where superres loses most (truth, both prediction
 import sys, numpy as np, relume, matplotlib
 matplotlib.use("Agg"); import matplotlib.pyplot as plt
 from relume.color import to_srgb8
-from relume.config import Config
 from relume.relight import fit
 from relume.pipeline import predict_superres
 from relume.metrics import psnr_srgb8

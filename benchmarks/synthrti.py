@@ -27,7 +27,6 @@ PUBLIC_SEVEN = ("Multi/Object1/material1", "Multi/Object1/material5", "Multi/Obj
                 "Multi/Object2/material3", "Multi/Object2/material7",
                 "Single/Object1/material2", "Single/Object1/material6")
 METRICS = ("psnr", "ssim", "psnr_linear", "flip", "psnr_highlights", "psnr_shadow_edges")
-EXTRA = ("extrapolated_share", "regularised_share")
 
 
 def find_cases(data: Path, pattern: str | None) -> list[str]:

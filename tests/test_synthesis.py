@@ -40,30 +40,19 @@ def _sh_field(directions, shape=(6, 5), seed=0):
 # Reconstruction (paper 6.1)
 # ---------------------------------------------------------------------------------------------
 
-def test_all_lit_is_barycentric_interpolation():
+@pytest.mark.parametrize("state, low, high, face", [(1.0, 0.0, 1.0, 0), (0.0, 0.0, 0.1, 9)])
+def test_reliable_corners_give_barycentric_interpolation(state, low, high, face):
+    """All corners reliably lit (Sbar = 1) or reliably shadowed (Sbar = 0): plain interpolation."""
     d = dome_directions(45)
-    rng = np.random.default_rng(1)
-    diffuse = rng.uniform(0.0, 1.0, size=(45, 8, 7, 3)).astype(np.float32)
-    k = _midpoint_of_triangle(d)
+    diffuse = np.random.default_rng(face).uniform(low, high, size=(45, 8, 7, 3)).astype(np.float32)
+    k = _midpoint_of_triangle(d, face=face)
     tri, w = _target(d, k)
-    ones = np.ones((45, 8, 7), np.float32)
-    reco = reconstruct(k, tri, w, ones[0], ones, diffuse, d)
+    sbar = np.full((45, 8, 7), state, np.float32)
+    reco = reconstruct(k, tri, w, sbar[0], sbar, diffuse, d)
     expected = sum(wi * diffuse[i] for i, wi in zip(tri, w))
     np.testing.assert_allclose(reco.image, expected, rtol=0, atol=1e-6)
     assert not reco.extrapolated.any() and not reco.uncertain.any()
     assert reco.image.dtype == np.float32
-
-
-def test_all_shadowed_is_barycentric_interpolation():
-    d = dome_directions(45)
-    diffuse = np.random.default_rng(2).uniform(0, 0.1, size=(45, 4, 4, 3)).astype(np.float32)
-    k = _midpoint_of_triangle(d, face=9)
-    tri, w = _target(d, k)
-    zeros = np.zeros((45, 4, 4), np.float32)
-    reco = reconstruct(k, tri, w, zeros[0], zeros, diffuse, d)
-    np.testing.assert_allclose(reco.image, sum(wi * diffuse[i] for i, wi in zip(tri, w)),
-                               atol=1e-6)
-    assert not reco.extrapolated.any()
 
 
 @pytest.mark.parametrize("outlier", [False, True])
