@@ -20,12 +20,21 @@ class Config:
     reference_quantile : rank quantile of the reference image ``P`` (paper: P_230 of 256).
     f_highlight : highlight threshold factor over ``P`` (paper: 2 or 4; METHOD.md picks 3).
     highlight_dilation : box size of the highlight-mask dilation (paper: 3x3 or 5x5).
+    max_highlight_area : largest connected highlight as a share of the image; broader lobes
+        stay in ``D`` (our addition, see :func:`relume.segmentation.highlight_masks`).
     f_lit : region-growing factor for lights ~10 deg apart (paper: 0.66-0.9; METHOD.md: 0.75).
     f_lit_spacing_deg : the light spacing ``f_lit`` was tuned for; the test uses
         ``f_lit ** (angle / f_lit_spacing_deg)``.
     shadow_cosine_prior : scale the region-growing test by the matte falloff towards the horizon
         (our addition to METHOD.md; see :func:`relume.segmentation.light_graph`).
+    shadow_level_quantile, shadow_level_factor : lit seeds where a light reaches
+        ``shadow_level_factor`` of the pixel's typical lit level (its ``shadow_level_quantile``
+        rank quantile; our addition, see :func:`relume.segmentation.level_seeds`; factor 0
+        turns it off).
     shadow_blur_neighbours : directions averaged into the blurred shadow maps (paper: 10).
+    highlight_flow_check : measure on the capture where the optical flow interpolates the
+        highlights better than a cross-fade and mix the two accordingly (our addition, see
+        :func:`relume.upsampling.highlight_flow_trust`); False: the flow everywhere (paper).
     levels : subdivision rounds of the light mesh (paper: 2, 230 -> ~3500).
     prior_window_radius : radius L of the image-prior windows (7x7 windows: 3).
     prior_iterations : regularisation iterations (paper: 3).
@@ -35,10 +44,14 @@ class Config:
     reference_quantile: float = 0.9
     f_highlight: float = 3.0
     highlight_dilation: int = 5
+    max_highlight_area: float = 0.05
     f_lit: float = 0.75
     f_lit_spacing_deg: float = 10.0
     shadow_cosine_prior: bool = True
+    shadow_level_quantile: float = 0.75
+    shadow_level_factor: float = 0.5
     shadow_blur_neighbours: int = 10
+    highlight_flow_check: bool = True
     levels: int = 2
     prior_window_radius: int = 3
     prior_iterations: int = 3

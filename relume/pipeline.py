@@ -187,7 +187,7 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
     if stop_after == "segmentation":
         return summary
     maps = _stage(work, "maps", summary, echo,
-                  lambda: _upsample_maps(field, seg, levels, workers, progress, work),
+                  lambda: _upsample_maps(field, seg, levels, config, workers, progress, work),
                   lambda: _load_maps(work))
     summary.synthesised = len(maps.directions) - field.n
     summary.reports = len(maps.reports)
@@ -239,13 +239,27 @@ def _load_segmentation(work: WorkFolder):
     return load_maps(work.path / "segmentation.zarr")[1]
 
 
-def _upsample_maps(field, seg, levels, workers, progress, work: WorkFolder):
-    from relume.upsampling import save_upsampled, upsample_maps
+def _upsample_maps(field, seg, levels, config, workers, progress, work: WorkFolder):
+    from relume.upsampling import save_upsampled
 
-    maps = upsample_maps(field.directions, seg.lit, seg.highlight, levels=levels,
-                         full_sphere=field.full_sphere, workers=workers, progress=progress)
+    maps = upsample_segmentation(field, seg, levels, config, workers, progress)
     save_upsampled(maps, work.path / "maps.npz")
     return maps
+
+
+def upsample_segmentation(field: ReflectanceField, seg, levels: int, config: Config,
+                          workers: int = 1, progress: bool = False):
+    """Paper section 5 on a segmented field: the flow-trust map of the highlight layers (when
+    ``config.highlight_flow_check``), then ``levels`` rounds of map upsampling."""
+    from relume.upsampling import highlight_flow_trust, upsample_maps
+
+    trust = None
+    if config.highlight_flow_check:
+        trust = highlight_flow_trust(field.directions, seg.diffuse, seg.highlight,
+                                     full_sphere=field.full_sphere, workers=workers)
+    return upsample_maps(field.directions, seg.lit, seg.highlight, levels=levels,
+                         full_sphere=field.full_sphere, workers=workers, progress=progress,
+                         flow_trust=trust)
 
 
 def _load_maps(work: WorkFolder):
@@ -460,14 +474,12 @@ def _prepared(train: ReflectanceField, config: Config, workers: int):
     """Segmentation and upsampled maps of ``train``, kept for the next call with the same
     field and configuration (the bench runs superres and superres-nopriors on one field)."""
     from relume.segmentation import segment_field
-    from relume.upsampling import upsample_maps
 
     key = (field_hash(train), config.to_json())
     if _PREPARED.get("key") != key:
         _PREPARED.clear()
         seg = segment_field(train, config, workers=workers)
-        maps = upsample_maps(train.directions, seg.lit, seg.highlight, levels=config.levels,
-                             full_sphere=train.full_sphere, workers=workers)
+        maps = upsample_segmentation(train, seg, config.levels, config, workers)
         _PREPARED.update(key=key, value=(seg, maps))
     return _PREPARED["value"]
 

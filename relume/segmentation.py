@@ -7,7 +7,7 @@
   :func:`smoothed_luminance`, :func:`shadow_seeds` and :func:`grow_lit`;
 - :func:`pack_shadow_maps` / :func:`unpack_shadow_maps`: 1 bit a pixel storage;
 - :func:`shadow_share_per_ring` / :func:`format_ring_report`: the diagnostic of METHOD.md;
-- :func:`separate_highlights`: ``D`` by exemplar-based hole filling and ``H = max(R - D, 0)``;
+- :func:`separate_highlights`: ``D`` by exemplar-based hole filling and ``H = R - D`` (with ``D <= R``);
 - :func:`segment_field`: all of it for a field, as a :class:`Segmentation`.
 """
 
@@ -76,16 +76,36 @@ def _box_dilate(mask: np.ndarray, size: int) -> np.ndarray:
     return cv2.dilate(mask.view(np.uint8), kernel).view(bool)
 
 
+def _drop_large_components(mask: np.ndarray, largest: float) -> np.ndarray:
+    """``mask`` without its 8-connected components of more than ``largest`` pixels."""
+    import cv2
+
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    too_large = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] > largest) + 1
+    if len(too_large) == 0:
+        return mask
+    return mask & ~np.isin(labels, too_large)
+
+
 def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
                     f_highlight: float = 3.0, p_floor: float = HIGHLIGHT_P_FLOOR,
                     dilation: int = 5, saturation: float | None = SATURATION,
-                    warn_fraction: float = 0.2) -> np.ndarray:
+                    max_area: float | None = 0.05, warn_fraction: float = 0.2) -> np.ndarray:
     """Highlight masks ``M_high`` of paper section 4.1 (METHOD.md, "Segmentation").
 
     A pixel of image ``i`` is a highlight when ``lum(R[i]) > f_highlight * max(P, p_floor)``, or
     when all its channels are sensor-saturated; the mask is then dilated with a
     ``dilation`` x ``dilation`` box to take in the haze around highlights. Image by image, so
     memory stays at one image.
+
+    Broad lobes are not highlights here (our addition to the paper, which assumes small
+    highlights): a connected component of the dilated mask larger than ``max_area`` of the
+    image is dropped, so the lobe stays in ``D``. Hole filling cannot invent the surface
+    under a lobe that covers a large part of the image (measured on SynthRTI
+    Single/Object1/material6, whose zenith lobe covers 49 % of the image: the invented ``D``
+    cost 3 dB against linear blending at 60 deg, and ``H = R - D`` carried the invented
+    patch outlines wherever the flow moved it), and a lobe that broad is smooth, which is
+    what interpolation handles well.
 
     Parameters
     ----------
@@ -98,6 +118,8 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
     saturation : linear value at or above which a channel counts as saturated; pixels with all
         channels saturated are highlights. None disables the test (HDR inputs, whose values
         above 1 are real radiance, not clipping).
+    max_area : largest connected highlight, as a share of the image (default 0.05); larger
+        components are left out of the mask. None keeps every component.
     warn_fraction : warn (naming the image) when more than this share of an image is masked.
 
     Returns
@@ -116,6 +138,8 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
         if saturation is not None:
             mask |= np.all(image >= saturation, axis=-1)
         out[i] = _box_dilate(mask, int(dilation))
+        if max_area is not None:
+            out[i] = _drop_large_components(out[i], max_area * height * width)
         share = out[i].mean()
         if share > warn_fraction:
             warnings.warn(f"highlight mask of image {i} covers {100 * share:.0f}% of the image "
@@ -197,6 +221,12 @@ def smoothed_luminance(images: np.ndarray, sigma: float = 1.0) -> np.ndarray:
     return out
 
 
+LIT_LEVEL_QUANTILE = 0.75
+"""Rank quantile of the per-pixel lit level of :func:`level_seeds`."""
+LIT_LEVEL_FACTOR = 0.5
+"""Share of the lit level above which a light is a lit seed (:func:`level_seeds`)."""
+
+
 def shadow_seeds(lum: np.ndarray, quantile: float = REFERENCE_QUANTILE,
                  rows_per_chunk: int = 64) -> np.ndarray:
     """Seeds of the lit regions (METHOD.md): ``S[i] = L[i] >= P_D``, with ``P_D`` the rank
@@ -220,6 +250,47 @@ def shadow_seeds(lum: np.ndarray, quantile: float = REFERENCE_QUANTILE,
         s = strip >= p_d
         np.put_along_axis(s, np.argmax(strip, axis=0)[None], True, axis=0)
         seeds[:, top:top + rows_per_chunk] = s
+    return seeds
+
+
+def level_seeds(lum: np.ndarray, quantile: float = LIT_LEVEL_QUANTILE,
+                factor: float = LIT_LEVEL_FACTOR, elevation_scale: np.ndarray | None = None,
+                rows_per_chunk: int = 64) -> np.ndarray:
+    """Lit seeds from the pixel's typical lit level (our addition to METHOD.md's seeds).
+
+    A light is also a seed where ``L[i] / z_i >= factor * Q(L / z)``, with ``Q`` the rank
+    quantile ``quantile`` over the lights of the pixel and ``z_i`` the elevation sine of light
+    ``i`` (``elevation_scale``; the matte falloff of the cosine prior; None: no scaling).
+
+    Why: the growth test compares a light with its lit neighbours. Under a glossy lobe that
+    is too broad to be a highlight (it stays in ``D``) the lights near the lobe are several
+    times brighter than the ones one ring away, so METHOD.md's rule labels every ring below the
+    lobe shadow and the synthesis then extrapolates the lobe into them (measured on SynthRTI
+    Single/Object1/material6: 18.7 % of the pixels "shadow" on each of the rings 10, 30 and
+    50 deg, identically, and -4 dB against linear blending at 60 deg). ``Q`` at 0.75 lies below
+    the few lights a lobe covers, and a cast shadow (a drop to the ambient level) stays far
+    below half of it, so real shadows are still found.
+
+    Parameters
+    ----------
+    lum : (n, H, W) float luminance ``L``.
+    quantile : rank quantile of the lit level (default 0.75).
+    factor : share of the lit level above which a light is a seed (default 0.5).
+    elevation_scale : (n,) positive scale per light (``z`` of the direction), or None.
+
+    Returns
+    -------
+    (n, H, W) bool.
+    """
+    n, height, _ = lum.shape
+    rank = int(round(quantile * (n - 1)))
+    scale = (np.ones(n, np.float32) if elevation_scale is None else
+             np.maximum(np.asarray(elevation_scale, np.float32), np.float32(1e-3)))
+    seeds = np.empty(lum.shape, dtype=bool)
+    for top in range(0, height, rows_per_chunk):
+        strip = lum[:, top:top + rows_per_chunk] / scale[:, None, None]
+        level = np.partition(strip, rank, axis=0)[rank]
+        seeds[:, top:top + rows_per_chunk] = strip >= np.float32(factor) * level
     return seeds
 
 
@@ -290,7 +361,9 @@ def grow_lit(seeds: np.ndarray, lum: np.ndarray, graph: LightGraph,
 def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = 0.75,
                 spacing_deg: float = 10.0, quantile: float = REFERENCE_QUANTILE,
                 presmooth_sigma: float = 1.0, full_sphere: bool = False,
-                initial: np.ndarray | None = None, cosine_prior: bool = True) -> np.ndarray:
+                initial: np.ndarray | None = None, cosine_prior: bool = True,
+                level_quantile: float = LIT_LEVEL_QUANTILE,
+                level_factor: float | None = LIT_LEVEL_FACTOR) -> np.ndarray:
     """Binary shadow maps ``S_i`` of paper section 4.2 (METHOD.md, "Segmentation").
 
     Per pixel, region growing of the lit regions over the graph of neighbouring light
@@ -311,6 +384,9 @@ def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = 0.75
     presmooth_sigma : Gaussian pre-smoothing of ``L`` in pixels (0: none).
     full_sphere : the lights cover both hemispheres (light stage triangulation).
     initial : optional (n, H, W) bool labels added to the seeds (e.g. a previous result).
+    cosine_prior : see :func:`light_graph` (domes only).
+    level_quantile, level_factor : the lit-level seeds of :func:`level_seeds` (our addition;
+        ``level_factor`` None or 0 turns them off and gives METHOD.md's rule).
 
     Returns
     -------
@@ -320,6 +396,9 @@ def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = 0.75
     if len(directions) != lum.shape[0]:
         raise ValueError(f"{lum.shape[0]} images but {len(directions)} light directions")
     seeds = shadow_seeds(lum, quantile)
+    if level_factor is not None and level_factor > 0:
+        scale = None if full_sphere or not cosine_prior else np.asarray(directions)[:, 2]
+        seeds |= level_seeds(lum, level_quantile, level_factor, scale)
     if initial is not None:
         seeds |= np.asarray(initial, dtype=bool)
     graph = light_graph(directions, f_lit, spacing_deg, full_sphere, cosine_prior)
@@ -400,7 +479,7 @@ class Segmentation:
     reference : (H, W) float32, the reference luminance ``P``.
     highlight_mask : (n, H, W) bool, the dilated highlight masks ``M_high``.
     diffuse : (n, H, W, C) float32, the highlight-free images ``D`` (hole-filled).
-    highlight : (n, H, W, C) float32, the highlight layers ``H = max(R - D, 0)``, zero outside
+    highlight : (n, H, W, C) float32, the highlight layers ``H = R - D`` (with ``D <= R``), zero outside
         the masks.
     lit : (n, H, W) bool, the shadow maps ``S`` (True = lit).
     """
@@ -444,17 +523,22 @@ def exemplar_neighbours(directions: np.ndarray, masks: np.ndarray, most: int = 6
 def separate_highlight(images: np.ndarray, masks: np.ndarray, index: int, exemplars: np.ndarray,
                        radius: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``D[i]`` and ``H[i]`` of one image (paper 4.1): the masked pixels are hole-filled from the
-    image itself and from the images ``exemplars`` (their own highlight pixels excluded), and
-    ``H[i] = max(R[i] - D[i], 0)`` inside the mask."""
+    image itself and from the images ``exemplars`` (their own highlight pixels excluded),
+    clamped to ``D[i] <= R[i]``, and ``H[i] = R[i] - D[i]`` inside the mask, so that
+    ``D[i] + H[i] = R[i]`` exactly."""
     from relume.inpaint import fill_holes
 
     image, hole = np.asarray(images[index], dtype=np.float32), masks[index]
     if not hole.any():
         return image.copy(), np.zeros_like(image)
-    diffuse = fill_holes(image, hole, exemplars=np.asarray(images[exemplars], dtype=np.float32),
-                         exemplar_valid=~masks[exemplars], radius=radius, seed=seed)
-    highlight = np.where(hole[..., None], np.maximum(image - diffuse, 0.0), 0.0).astype(np.float32)
-    return diffuse.astype(np.float32), highlight
+    filled = fill_holes(image, hole, exemplars=np.asarray(images[exemplars], dtype=np.float32),
+                        exemplar_valid=~masks[exemplars], radius=radius, seed=seed)
+    # A highlight only adds light, so the highlight-free image is never brighter than the
+    # photograph. Clamping keeps R = D + H exact: an invented patch that is brighter than R
+    # would otherwise survive in D (and in every interpolation of D) with H clipped to zero.
+    diffuse = np.minimum(filled, image).astype(np.float32)
+    highlight = np.where(hole[..., None], image - diffuse, 0.0).astype(np.float32)
+    return diffuse, highlight
 
 
 _WORKER: dict = {}
@@ -512,7 +596,7 @@ def segment_field(field, config=None, workers: int = 1, progress: bool = False) 
     """Segment a reflectance field (paper section 4, METHOD.md "Segmentation").
 
     ``P`` (rank quantile), highlight masks (``f_highlight`` over ``max(P, p_floor)``, dilated),
-    hole-filled ``D`` and ``H = max(R - D, 0)``, then shadow maps by region growing on
+    hole-filled ``D`` and ``H = R - D`` (with ``D <= R``), then shadow maps by region growing on
     ``lum(D)`` over the neighbour graph of light directions.
 
     Parameters
@@ -527,11 +611,14 @@ def segment_field(field, config=None, workers: int = 1, progress: bool = False) 
     config = config or Config()
     reference = reference_image(field.images, config.reference_quantile)
     masks = highlight_masks(field.images, reference, f_highlight=config.f_highlight,
-                            dilation=config.highlight_dilation)
+                            dilation=config.highlight_dilation,
+                            max_area=config.max_highlight_area)
     diffuse, highlight = separate_highlights(field.images, masks, field.directions,
                                              field.full_sphere, seed=config.seed,
                                              workers=workers, progress=progress)
     lit = shadow_maps(diffuse, field.directions, f_lit=config.f_lit,
                       spacing_deg=config.f_lit_spacing_deg, quantile=config.reference_quantile,
-                      full_sphere=field.full_sphere, cosine_prior=config.shadow_cosine_prior)
+                      full_sphere=field.full_sphere, cosine_prior=config.shadow_cosine_prior,
+                      level_quantile=config.shadow_level_quantile,
+                      level_factor=config.shadow_level_factor)
     return Segmentation(reference, masks, diffuse, highlight, lit)

@@ -98,6 +98,8 @@ class UpsampledMaps:
     triangle : (m, 3) int, the measured directions of the triangle containing each direction.
     weights : (m, 3) float, its barycentric weights (corners below 1e-6 have weight 0).
     reports : the edges whose shadows vanished or shrank in the blend.
+    flow_trust : (H, W) float32 weight of the flow against the cross-fade of the highlight
+        layers (:func:`highlight_flow_trust`), or None when the flow was used everywhere.
     """
 
     directions: np.ndarray
@@ -109,6 +111,7 @@ class UpsampledMaps:
     triangle: np.ndarray
     weights: np.ndarray
     reports: list[EdgeReport]
+    flow_trust: np.ndarray | None = None
 
     @property
     def n_measured(self) -> int:
@@ -132,8 +135,12 @@ class UpsampledMaps:
 # ---------------------------------------------------------------------------------------------
 
 def midpoint_maps(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,
-                  highlight_b: np.ndarray, flow_params=None, levelset_params: dict | None = None):
+                  highlight_b: np.ndarray, flow_params=None, levelset_params: dict | None = None,
+                  flow_trust: np.ndarray | None = None):
     """Shadow map and highlight layer at the midpoint of one edge (paper 5.1 and 5.2).
+
+    ``flow_trust`` (H, W) in [0, 1] (:func:`highlight_flow_trust`) mixes the flow's highlight
+    layer with the cross-fade ``(H_a + H_b) / 2`` per pixel; None uses the flow everywhere.
 
     Returns ``(lit_k (H, W) bool, highlight_k (H, W, C) float32, info)`` where ``info`` is the
     level-set :class:`~relume.levelset.BlendInfo`.
@@ -143,7 +150,151 @@ def midpoint_maps(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,
 
     lit_k, info = blend_shadow_maps(lit_a, lit_b, return_info=True, **(levelset_params or {}))
     highlight_k = interpolate_highlights(highlight_a, highlight_b, flow_params)
+    if flow_trust is not None:
+        highlight_k = mix_with_cross_fade(highlight_k, highlight_a, highlight_b, 0.5, flow_trust)
     return lit_k, highlight_k.astype(np.float32), info
+
+
+def mix_with_cross_fade(flowed: np.ndarray, highlight_a: np.ndarray, highlight_b: np.ndarray,
+                        t: float, trust: np.ndarray) -> np.ndarray:
+    """``trust * flowed + (1 - trust) * ((1 - t) H_a + t H_b)``, (H, W, C) float32."""
+    w = np.asarray(trust, dtype=np.float32)[..., None]
+    fade = (1.0 - t) * np.asarray(highlight_a, np.float32) + t * np.asarray(highlight_b, np.float32)
+    return (w * flowed + (1.0 - w) * fade).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Where the flow can be trusted: measured on the capture itself
+# ---------------------------------------------------------------------------------------------
+
+def validation_triples(directions: np.ndarray, full_sphere: bool = False,
+                       min_opposition: float = 0.85, t_range: tuple[float, float] = (0.25, 0.75)
+                       ) -> list[tuple[int, int, int, float]]:
+    """Measured directions that lie between two of their neighbours, as ``(i, m, j, t)``.
+
+    For every measured ``m``, the pair of its neighbours ``(i, j)`` whose great-circle
+    directions leave ``m`` most nearly opposite (cosine of the angle between the tangents below
+    ``-min_opposition``), with ``m`` at fraction ``t = angle(i, m) / (angle(i, m) +
+    angle(m, j))`` inside ``t_range``: ``m`` then plays the midpoint of an edge ``(i, j)``
+    twice as long as the capture's own edges.
+    """
+    from relume.sphere import angle_between, neighbours
+
+    d = normalize(np.asarray(directions, dtype=np.float64))
+    adjacency = neighbours(triangulate(d, full_sphere=full_sphere))
+    triples = []
+    for m, nbrs in enumerate(adjacency):
+        if len(nbrs) < 2:
+            continue
+        tangent = d[nbrs] - (d[nbrs] @ d[m])[:, None] * d[m]
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+        cosine = tangent @ tangent.T
+        a, b = np.unravel_index(np.argmin(cosine), cosine.shape)
+        if cosine[a, b] > -min_opposition:
+            continue
+        i, j = int(nbrs[a]), int(nbrs[b])
+        t = float(angle_between(d[i], d[m]) / (angle_between(d[i], d[m]) + angle_between(d[m], d[j])))
+        if t_range[0] <= t <= t_range[1]:
+            triples.append((i, m, j, t))
+    return triples
+
+
+_TRUST: dict = {}
+
+
+def _validation_errors(triple):
+    """Per-pixel sRGB errors of the flow and of the cross-fade at one validation direction."""
+    from relume.color import linear_to_srgb as encode, luminance
+    from relume.flow import interpolate_highlights
+
+    i, m, j, t = triple
+    diffuse, highlight, params = _TRUST["diffuse"], _TRUST["highlight"], _TRUST["params"]
+    h_i, h_j = np.asarray(highlight[i], np.float32), np.asarray(highlight[j], np.float32)
+    d_m = np.asarray(diffuse[m], np.float32)
+    truth = encode(luminance(d_m + np.asarray(highlight[m], np.float32)))
+    flowed = interpolate_highlights(h_i, h_j, params, t=t)
+    fade = (1.0 - t) * h_i + t * h_j
+    return (np.abs(encode(luminance(d_m + flowed)) - truth),
+            np.abs(encode(luminance(d_m + fade)) - truth))
+
+
+def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight: np.ndarray,
+                         full_sphere: bool = False, flow_params=None, sigma: float = 8.0,
+                         sharpness: float = 4.0, margin: float = 1.5, evidence: float = 0.02,
+                         workers: int = 1) -> np.ndarray:
+    """Where the optical flow interpolates this capture's highlights better than a cross-fade.
+
+    Our addition to paper 5.1, which assumes the flow always finds the highlight's motion. At
+    sparse domes it often does not (mirror-like metal whose highlights move by more than their
+    size between lights 20 deg apart; measured on SynthRTI Multi/Object2/material7: the flowed
+    highlights cost 2.5 dB against the cross-fade). The capture can tell: every measured
+    direction ``m`` that lies between two of its neighbours (:func:`validation_triples`) is
+    predicted from them, ``D_m + H`` with ``H`` once from the flow and once from the
+    cross-fade, and both are compared with the photograph ``R_m`` (luminance, sRGB-encoded,
+    like the 8-bit metrics). The per-pixel errors summed over all such ``m`` and blurred with a
+    Gaussian of ``sigma`` px give ``E_flow`` and ``E_fade``; the trust is
+
+        ``T = (E_fade^p + e^p) / (E_fade^p + (b E_flow)^p + e^p)``,  ``p = sharpness``,
+        ``b = margin``,
+
+    1 where the flow is much better, 1/2 where the flow's error is ``1 / b`` of the
+    cross-fade's, 0 where the flow is worse, and 1 (the paper's method) where there is no
+    evidence (both errors far below ``e = evidence * count``, with ``count`` the number of
+    validation directions). The validation edges are twice as long as the capture's own, so
+    the test is strict: where the flow is only right over short distances the cross-fade takes
+    over. The margin is there because a wrong flow costs more than a right one gains (a
+    misplaced highlight is counted twice, where it is and where it should be); measured with
+    ``benchmarks/flow_trust.py``: on Multi/Object2/material7 ``b = 1`` still lost 0.5 dB
+    against the cross-fade, ``b = 1.5`` none, and on the analytic scene the flow kept its
+    full gain.
+
+    Parameters
+    ----------
+    directions : (n, 3) measured light directions.
+    diffuse, highlight : (n, H, W, C) ``D`` and ``H`` of the segmentation.
+    full_sphere : light-stage triangulation.
+    flow_params : :class:`relume.flow.FlowParameters` (defaults when None).
+    sigma : Gaussian blur (px) of the summed errors (default 8).
+    sharpness : exponent ``p`` (default 4).
+    margin : factor ``b`` on the flow's error (default 1.5).
+    evidence : per-validation error (sRGB units) below which the flow is kept (default 0.02).
+    workers : processes for the validation flows.
+
+    Returns (H, W) float32 in [0, 1].
+    """
+    import cv2
+
+    triples = validation_triples(directions, full_sphere)
+    shape = np.asarray(diffuse[0]).shape[:2]
+    if not triples:
+        return np.ones(shape, np.float32)
+    _TRUST.update(diffuse=diffuse, highlight=highlight, params=flow_params)
+    e_flow = np.zeros(shape, np.float64)
+    e_fade = np.zeros(shape, np.float64)
+    try:
+        for flow_error, fade_error in _map_in_workers(_validation_errors, triples, workers):
+            e_flow += flow_error
+            e_fade += fade_error
+    finally:
+        _TRUST.clear()
+    e_flow = cv2.GaussianBlur(e_flow, (0, 0), sigma)
+    e_fade = cv2.GaussianBlur(e_fade, (0, 0), sigma)
+    floor = (evidence * len(triples)) ** sharpness
+    fade_p = e_fade ** sharpness
+    flow_p = (margin * e_flow) ** sharpness
+    return ((fade_p + floor) / (fade_p + flow_p + floor)).astype(np.float32)
+
+
+def _map_in_workers(task, items: list, workers: int):
+    """``map(task, items)`` in forked worker processes (in order), or here for one worker."""
+    if workers <= 1 or len(items) < 2:
+        yield from map(task, items)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        yield from pool.map(task, items, chunksize=4)
 
 
 _LEVEL: dict = {}
@@ -154,7 +305,8 @@ def _edge_task(edge: tuple[int, int]):
     a, b = edge
     maps = _LEVEL["maps"]
     lit_k, highlight_k, info = midpoint_maps(maps.lit(a), maps.lit(b), maps.highlight[a],
-                                             maps.highlight[b], _LEVEL["flow"], _LEVEL["levelset"])
+                                             maps.highlight[b], _LEVEL["flow"], _LEVEL["levelset"],
+                                             maps.flow_trust)
     packed, _ = pack_shadow_maps(lit_k[None])
     flat = highlight_k.reshape(-1, highlight_k.shape[-1])
     nonzero = np.flatnonzero(np.any(flat != 0, axis=1)).astype(np.int32)
@@ -183,7 +335,8 @@ def _run_edges(pairs: list[tuple[int, int]], workers: int, bar):
 
 def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray, levels: int = 2,
                   full_sphere: bool = False, flow_params=None, levelset_params: dict | None = None,
-                  workers: int = 1, progress: bool = False, only_edges=None) -> UpsampledMaps:
+                  workers: int = 1, progress: bool = False, only_edges=None,
+                  flow_trust: np.ndarray | None = None) -> UpsampledMaps:
     """Subdivide the light mesh ``levels`` times, synthesising the maps of every midpoint.
 
     Paper section 5 with METHOD.md: each level inserts the normalised midpoint of every edge of
@@ -204,6 +357,8 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
     progress : show a progress bar per level.
     only_edges : optional function ``(level, edges (e, 2), directions) -> bool mask`` choosing
         which edges to subdivide (for synthesising only what a rendering needs); default all.
+    flow_trust : optional (H, W) weights of the flow against the cross-fade of the highlight
+        layers (:func:`highlight_flow_trust`); None uses the flow everywhere (the paper).
     """
     n, h, w = lit.shape
     layers = SparseLayers(tuple(highlight.shape[1:]))
@@ -213,7 +368,8 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
         directions=normalize(np.asarray(directions, dtype=np.float64)), level=np.zeros(n, int),
         parents=-np.ones((n, 2), int), lit_packed=packed, highlight=layers,
         image_shape=tuple(highlight.shape[1:]), triangle=np.zeros((0, 3), int),
-        weights=np.zeros((0, 3)), reports=[])
+        weights=np.zeros((0, 3)), reports=[],
+        flow_trust=None if flow_trust is None else np.asarray(flow_trust, np.float32))
     for level in range(1, levels + 1):
         _subdivide_once(maps, level, full_sphere, flow_params, levelset_params, workers, progress,
                         only_edges)
@@ -301,7 +457,9 @@ def save_upsampled(maps: UpsampledMaps, path) -> None:
                      highlight_indices=_concat(maps.highlight.indices, np.int32, (0,)),
                      highlight_values=_concat(maps.highlight.values, np.float32,
                                               (0, maps.image_shape[2])),
-                     reports=np.asarray(json.dumps(reports)))
+                     reports=np.asarray(json.dumps(reports)),
+                     flow_trust=(np.zeros((0, 0), np.float32) if maps.flow_trust is None
+                                 else maps.flow_trust))
 
 
 def _concat(parts: list[np.ndarray], dtype, empty_shape) -> np.ndarray:
@@ -320,5 +478,7 @@ def load_upsampled(path) -> UpsampledMaps:
                               [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])])
         reports = [EdgeReport(r["level"], tuple(r["ends"]), r["direction"], r["message"])
                    for r in json.loads(str(data["reports"]))]
+        trust = data["flow_trust"] if "flow_trust" in data.files else np.zeros((0, 0))
         return UpsampledMaps(data["directions"], data["level"], data["parents"], data["lit_packed"],
-                             layers, shape, data["triangle"], data["weights"], reports)
+                             layers, shape, data["triangle"], data["weights"], reports,
+                             trust if trust.size else None)

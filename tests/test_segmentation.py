@@ -9,8 +9,9 @@ import pytest
 
 from relume import synthetic
 from relume.color import luminance
-from relume.segmentation import (format_ring_report, grow_lit, highlight_masks, light_graph,
-                                 pack_shadow_maps, reference_image, shadow_maps, shadow_seeds,
+from relume.segmentation import (format_ring_report, grow_lit, highlight_masks, level_seeds,
+                                 light_graph, pack_shadow_maps, reference_image,
+                                 separate_highlight, shadow_maps, shadow_seeds,
                                  shadow_share_per_ring, smoothed_luminance, unpack_shadow_maps)
 
 WIDTH, HEIGHT = 96, 72
@@ -76,7 +77,7 @@ def test_saturated_pixel_is_highlight():
     images = np.full((6, 16, 16, 3), 0.9, np.float32)     # P = 0.9: 1.0 is no highlight by ratio
     images[2, 4, 4] = 1.0                                 # all channels clipped
     images[3, 4, 4] = (1.0, 1.0, 0.5)                     # two channels only: not saturated
-    masks = highlight_masks(images, reference_image(images))
+    masks = highlight_masks(images, reference_image(images), max_area=None)
     assert masks[2, 2:7, 2:7].all() and masks[2].sum() == 25   # the pixel, dilated 5x5
     assert not masks[3].any()
     assert not highlight_masks(images, reference_image(images), saturation=None).any()
@@ -86,10 +87,63 @@ def test_highlight_warns_naming_the_image(dome):
     images = dome.images[:12].copy()
     images[3] *= 20.0
     with pytest.warns(UserWarning, match="image 3 "):
-        highlight_masks(images, reference_image(dome.images))
+        highlight_masks(images, reference_image(dome.images), max_area=None)
+
+
+def test_broad_lobe_stays_in_diffuse_small_glint_is_masked():
+    images = np.full((8, 100, 100, 3), 0.1, np.float32)
+    yy, xx = np.mgrid[:100, :100]
+    lobe = (yy - 30) ** 2 + (xx - 30) ** 2 < 20 ** 2          # 12.6 % of the image
+    glint = (yy - 80) ** 2 + (xx - 80) ** 2 < 2 ** 2
+    images[0][lobe] = 1.0
+    images[0][glint] = 1.0
+    masks = highlight_masks(images, np.full((100, 100), 0.1, np.float32), max_area=0.05)
+    assert not masks[0][lobe].any()
+    assert masks[0][glint].all()
+    everything = highlight_masks(images, np.full((100, 100), 0.1, np.float32), max_area=None)
+    assert everything[0][lobe].all()
+
+
+def test_diffuse_never_brighter_than_the_photograph(dome):
+    masks = highlight_masks(dome.images, reference_image(dome.images))
+    index = int(np.argmax(masks.sum(axis=(1, 2))))
+    diffuse, highlight = separate_highlight(dome.images, masks, index, np.array([index - 1]))
+    assert np.all(diffuse <= dome.images[index])
+    np.testing.assert_allclose(diffuse + highlight, dome.images[index], atol=1e-6)
+    assert np.all(highlight >= 0) and not highlight[~masks[index]].any()
 
 
 # --- shadows ---------------------------------------------------------------------------------
+
+def _lobe_luminance():
+    """(49, 1, 3) luminances on the SynthRTI-like rings: a matte pixel under a broad zenith lobe,
+    the same with a cast shadow on the rings at 10 and 30 deg, and a plain matte pixel."""
+    directions = synthetic.ring_directions(*SYNTHRTI_RINGS)
+    z = directions[:, 2]
+    off_zenith = np.degrees(np.arccos(np.clip(z, -1, 1)))
+    lobe = 0.1 * z + 2.0 * np.exp(-0.5 * (off_zenith / 12.0) ** 2)     # 9 lights in the lobe
+    shadowed = lobe.copy()
+    elevation = np.degrees(np.arcsin(z))
+    cast = elevation < 40
+    shadowed[cast] = 0.003
+    lum = np.stack([lobe, shadowed, 0.1 * z], axis=1)[:, None, :].astype(np.float32)
+    return directions, lum, cast
+
+
+def test_broad_lobe_is_not_a_shadow_but_cast_shadows_are():
+    directions, lum, cast = _lobe_luminance()
+    plain = shadow_maps(lum, directions, presmooth_sigma=0, level_factor=None)
+    assert not plain[:, 0, 0].all()                       # METHOD.md's rule: the lobe's rings "shadow"
+    lit = shadow_maps(lum, directions, presmooth_sigma=0)
+    assert lit[:, 0, 0].all()                             # lit-level seeds: the whole dome lit
+    np.testing.assert_array_equal(lit[:, 0, 1], ~cast)    # the cast shadow is still found
+    assert lit[:, 0, 2].all()
+
+
+def test_level_seeds_threshold():
+    lum = np.array([1.0, 1.0, 1.0, 0.6, 0.4, 0.01], np.float32)[:, None, None]
+    seeds = level_seeds(lum, quantile=0.75, factor=0.5)[:, 0, 0]
+    np.testing.assert_array_equal(seeds, [True, True, True, True, False, False])
 
 def test_shadow_maps_match_true_cast_shadows(dome, dome_lit):
     elevation = np.degrees(np.arcsin(dome.directions[:, 2]))

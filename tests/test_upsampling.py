@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from relume.synthetic import default_scene, dome_directions, render
+from relume import upsampling as up
 from relume.upsampling import SparseLayers, edge_strip, upsample_maps
 
 
@@ -93,3 +94,55 @@ def test_edge_strip_has_all_recursive_midpoints(scene_maps) -> None:
     assert len(t) == 9 and lit.shape[0] == 9 and high.shape[0] == 9
     np.testing.assert_array_equal(lit[0], truth.lit[0])
     np.testing.assert_array_equal(high[-1], truth.specular[1])
+
+
+# --- where the flow can be trusted ------------------------------------------------------------
+
+def _moving_highlights(teleport: bool, size: int = 64):
+    """D = 0.2 everywhere; H a Gaussian blob whose position follows the light smoothly (the
+    flow's case) or jumps to a random place for every light (no motion to find)."""
+    from relume.synthetic import ring_directions
+
+    directions = ring_directions([30, 45, 60, 75], [12, 12, 12, 12])
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[:size, :size].astype(np.float32)
+    highlight = np.zeros((len(directions), size, size, 3), np.float32)
+    for i, d in enumerate(directions):
+        cx, cy = ((rng.uniform(12, size - 12, 2)) if teleport else
+                  (size / 2 + 20 * d[0], size / 2 - 20 * d[1]))
+        highlight[i] = (2.0 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 2.5 ** 2)))[..., None]
+    diffuse = np.full_like(highlight, 0.2)
+    return directions, diffuse, highlight
+
+
+def test_validation_triples_lie_between_their_ends():
+    from relume.sphere import angle_between
+    from relume.synthetic import ring_directions
+
+    directions = ring_directions([30, 45, 60, 75], [12, 12, 12, 12])
+    triples = up.validation_triples(directions)
+    assert len(triples) >= 40
+    for i, m, j, t in triples:
+        assert len({i, m, j}) == 3 and 0.25 <= t <= 0.75
+        through = angle_between(directions[i], directions[m]) + angle_between(directions[m], directions[j])
+        assert through < 1.05 * angle_between(directions[i], directions[j])   # nearly collinear
+
+
+def test_flow_trusted_where_highlights_move_smoothly_not_where_they_jump():
+    smooth = up.highlight_flow_trust(*_moving_highlights(teleport=False))
+    jumping = up.highlight_flow_trust(*_moving_highlights(teleport=True))
+    assert smooth.shape == (64, 64) and 0 <= smooth.min() and smooth.max() <= 1
+    centre = np.s_[12:52, 12:52]
+    assert smooth[centre].mean() > 0.9
+    assert jumping[centre].mean() < 0.3
+
+
+def test_zero_trust_gives_the_cross_fade():
+    directions, diffuse, highlight = _moving_highlights(teleport=False)
+    lit = np.ones(highlight.shape[:3], bool)
+    maps = up.upsample_maps(directions, lit, highlight, levels=1,
+                            flow_trust=np.zeros(highlight.shape[1:3], np.float32))
+    for k in range(len(directions), len(maps.directions)):
+        a, b = maps.parents[k]
+        np.testing.assert_allclose(maps.highlight[k], 0.5 * (highlight[a] + highlight[b]), atol=1e-6)
+    assert maps.flow_trust is not None
