@@ -134,6 +134,7 @@ class RunSummary:
     seconds: dict = dataclass_field(default_factory=dict)
     resumed: list = dataclass_field(default_factory=list)
     reports: int = 0
+    flow_trust: float | None = None
     extrapolated_share: float = 0.0
     regularised_share: float = 0.0
 
@@ -142,6 +143,9 @@ class RunSummary:
         for stage, seconds in self.seconds.items():
             note = " (resumed)" if stage in self.resumed else ""
             out.append(f"  {stage:<13}{seconds:8.1f} s{note}")
+        if self.flow_trust is not None:
+            out.append(f"  highlight flow trusted on {100 * self.flow_trust:.1f}% of the image "
+                       f"(mean weight; the rest is cross-faded)")
         out.append(f"  pixels extrapolated {100 * self.extrapolated_share:.2f}%, regularised by "
                    f"priors {100 * self.regularised_share:.2f}%")
         if self.reports:
@@ -191,6 +195,7 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
                   lambda: _load_maps(work))
     summary.synthesised = len(maps.directions) - field.n
     summary.reports = len(maps.reports)
+    summary.flow_trust = None if maps.flow_trust is None else float(maps.flow_trust.mean())
     if stop_after == "maps":
         return summary
     start = time.perf_counter()
@@ -371,6 +376,8 @@ def field_description(field, maps, config: Config, levels: int, priors: bool, fm
         "config": config.to_dict(),
         "input": {"source": str(field.metadata.get("source", "")), "hash": field_hash(field),
                   "files": file_hashes(field)},
+        "highlight_flow_trust": (None if maps.flow_trust is None
+                                 else round(float(maps.flow_trust.mean()), 6)),
         "edge_reports": [{"level": r.level, "ends": [int(e) for e in r.ends],
                           "direction": int(r.direction), "message": r.message} for r in maps.reports],
         "lights": lights,
@@ -463,7 +470,8 @@ def predict_superres(train: ReflectanceField, directions: np.ndarray, priors: bo
     info = {"extrapolated_share": float(shares[:, 0].mean()),
             "regularised_share": float(shares[:, 1].mean()),
             "synthesised_images": len(synthesised), "dense_directions": len(maps.directions),
-            "edge_reports": len(maps.reports)}
+            "edge_reports": len(maps.reports),
+            "flow_trust": None if maps.flow_trust is None else float(maps.flow_trust.mean())}
     return out, info
 
 

@@ -220,7 +220,7 @@ def _validation_errors(triple):
 
 def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight: np.ndarray,
                          full_sphere: bool = False, flow_params=None, sigma: float = 8.0,
-                         sharpness: float = 4.0, margin: float = 1.5, evidence: float = 0.02,
+                         sharpness: float = 4.0, margin: float = 2.0, evidence: float = 1e-4,
                          workers: int = 1) -> np.ndarray:
     """Where the optical flow interpolates this capture's highlights better than a cross-fade.
 
@@ -239,14 +239,25 @@ def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight:
 
     1 where the flow is much better, 1/2 where the flow's error is ``1 / b`` of the
     cross-fade's, 0 where the flow is worse, and 1 (the paper's method) where there is no
-    evidence (both errors far below ``e = evidence * count``, with ``count`` the number of
-    validation directions). The validation edges are twice as long as the capture's own, so
-    the test is strict: where the flow is only right over short distances the cross-fade takes
-    over. The margin is there because a wrong flow costs more than a right one gains (a
-    misplaced highlight is counted twice, where it is and where it should be); measured with
-    ``benchmarks/flow_trust.py``: on Multi/Object2/material7 ``b = 1`` still lost 0.5 dB
-    against the cross-fade, ``b = 1.5`` none, and on the analytic scene the flow kept its
-    full gain.
+    evidence at all (both errors far below ``e = evidence * count``, with ``count`` the number
+    of validation directions; without highlights ``H`` is zero either way). The validation
+    edges are twice as long as the capture's own, so the test is strict: where the flow is
+    only right over short distances the cross-fade takes over. The margin is there because a
+    wrong flow costs more than a right one gains (a misplaced highlight is counted twice, where
+    it is and where it should be). Measured with ``benchmarks/flow_trust.py`` (``D``
+    interpolated, only ``H`` differs; 8-bit PSNR in the highlight region):
+
+    ===========================  =====  ==========  ===================  ===================
+    set                          flow   cross-fade  b = 1.5              b = 2 (default)
+    ===========================  =====  ==========  ===================  ===================
+    SynthRTI M/O2/material3      17.90  21.77       21.23                21.66
+    analytic scene (230 lights)  20.93  19.41       20.15                19.85
+    analytic path                16.96  18.61       17.08                17.30
+    ===========================  =====  ==========  ===================  ===================
+
+    (evidence 1e-4; with evidence 0.02 the small highlights of material3 fell below the
+    floor after the blur and kept the flow: 18.93.) On SynthRTI material7 ``b = 1`` lost
+    0.6 dB overall against the cross-fade, ``b = 1.5`` 0.1 dB.
 
     Parameters
     ----------
