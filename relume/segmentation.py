@@ -4,10 +4,11 @@
 - :func:`highlight_masks`: the highlight masks ``M_high`` (section 4.1);
 - :func:`shadow_maps`: the binary shadow maps ``S_i`` by region growing over the graph of
   neighbouring light directions (section 4.2), with its parts :func:`light_graph`,
-  :func:`smoothed_luminance`, :func:`shadow_seeds` and :func:`grow_lit`;
+  :func:`smoothed_luminance`, :func:`shadow_seeds`, :func:`level_seeds` and :func:`grow_lit`;
 - :func:`pack_shadow_maps` / :func:`unpack_shadow_maps`: 1 bit a pixel storage;
 - :func:`shadow_share_per_ring` / :func:`format_ring_report`: the diagnostic of METHOD.md;
-- :func:`separate_highlights`: ``D`` by exemplar-based hole filling and ``H = R - D`` (with ``D <= R``);
+- :func:`separate_highlights`: ``D`` by exemplar-based hole filling and ``H = R - D``
+  (with ``D <= R``);
 - :func:`segment_field`: all of it for a field, as a :class:`Segmentation`.
 """
 
