@@ -49,7 +49,7 @@ class Config:
     f_lit_spacing_deg: float = 10.0
     shadow_cosine_prior: bool = True
     shadow_level_quantile: float = 0.75
-    shadow_level_factor: float = 0.5
+    shadow_level_factor: float = 0.75
     shadow_blur_neighbours: int = 10
     highlight_flow_check: bool = True
     levels: int = 2

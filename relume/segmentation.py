@@ -224,7 +224,7 @@ def smoothed_luminance(images: np.ndarray, sigma: float = 1.0) -> np.ndarray:
 
 LIT_LEVEL_QUANTILE = 0.75
 """Rank quantile of the per-pixel lit level of :func:`level_seeds`."""
-LIT_LEVEL_FACTOR = 0.5
+LIT_LEVEL_FACTOR = 0.75
 """Share of the lit level above which a light is a lit seed (:func:`level_seeds`)."""
 
 
@@ -270,13 +270,17 @@ def level_seeds(lum: np.ndarray, quantile: float = LIT_LEVEL_QUANTILE,
     Single/Object1/material6: 18.7 % of the pixels "shadow" on each of the rings 10, 30 and
     50 deg, identically, and -4 dB against linear blending at 60 deg). ``Q`` at 0.75 lies below
     the few lights a lobe covers, and a cast shadow (a drop to the ambient level) stays far
-    below half of it, so real shadows are still found.
+    far below it, so real shadows are still found. The factor: on the analytic scene (cast
+    shadows over an ambient of 0.02) 0.5 cost 0.5 dB against no level seeds (29.71 vs
+    30.25), 0.25 cost 2 dB, 0.75 and 1.0 nothing
+    (30.25); on SynthRTI material6, material3 and material7 0.5 and 0.75 give the same PSNR
+    within 0.01 dB.
 
     Parameters
     ----------
     lum : (n, H, W) float luminance ``L``.
     quantile : rank quantile of the lit level (default 0.75).
-    factor : share of the lit level above which a light is a seed (default 0.5).
+    factor : share of the lit level above which a light is a seed (default 0.75).
     elevation_scale : (n,) positive scale per light (``z`` of the direction), or None.
 
     Returns
