@@ -270,11 +270,10 @@ def level_seeds(lum: np.ndarray, quantile: float = LIT_LEVEL_QUANTILE,
     Single/Object1/material6: 18.7 % of the pixels "shadow" on each of the rings 10, 30 and
     50 deg, identically, and -4 dB against linear blending at 60 deg). ``Q`` at 0.75 lies below
     the few lights a lobe covers, and a cast shadow (a drop to the ambient level) stays far
-    far below it, so real shadows are still found. The factor: on the analytic scene (cast
-    shadows over an ambient of 0.02) 0.5 cost 0.5 dB against no level seeds (29.71 vs
-    30.25), 0.25 cost 2 dB, 0.75 and 1.0 nothing
-    (30.25); on SynthRTI material6, material3 and material7 0.5 and 0.75 give the same PSNR
-    within 0.01 dB.
+    below it, so real shadows are still found. The factor (8-bit PSNR of ``superres-nopriors``):
+    on the analytic scene (cast shadows over an ambient of 0.02) 0.5 cost 0.5 dB against no
+    level seeds (29.71 vs 30.25), 0.25 cost 2 dB, 0.75 and 1.0 nothing (30.25); on SynthRTI
+    material6, material3 and material7 0.5 and 0.75 give the same PSNR within 0.01 dB.
 
     Parameters
     ----------
