@@ -36,6 +36,7 @@ import numpy as np
 from relume.config import Config
 from relume.errors import CaptureError
 from relume.field import ReflectanceField
+from relume.parallel import fork_map
 
 STAGES = ("segmentation", "maps", "synthesis")
 FORMATS = {"exr": ".exr", "png16": ".png", "zarr": ".exr"}
@@ -332,7 +333,7 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config, priors: bool,
                disable=None if progress else True)
     shares = []
     try:
-        for share in _map_tasks(_synthesise_task, todo, workers):
+        for share in fork_map(_synthesise_task, todo, workers):
             shares.append(share)
             bar.update()
     finally:
@@ -340,18 +341,6 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config, priors: bool,
         _SYNTH.clear()
     shares = np.asarray(shares)
     return float(shares[:, 0].mean()), float(shares[:, 1].mean())
-
-
-def _map_tasks(task, items: list, workers: int):
-    if workers <= 1:
-        for item in items:
-            yield task(item)
-        return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-        yield from pool.map(task, items, chunksize=8)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -456,7 +445,7 @@ def predict_superres(train: ReflectanceField, directions: np.ndarray, priors: bo
     _SYNTH.update(maps=maps, diffuse=seg.diffuse, priors=priors, config=config,
                   sbar=measured_blurred_shadows(maps, config.shadow_blur_neighbours))
     try:
-        results = list(_map_tasks(_synthesise_in_memory, synthesised, workers))
+        results = list(fork_map(_synthesise_in_memory, synthesised, workers))
     finally:
         _SYNTH.clear()
     images = {k: image for k, (image, _) in zip(synthesised, results)}

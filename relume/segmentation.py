@@ -79,9 +79,7 @@ def _box_dilate(mask: np.ndarray, size: int) -> np.ndarray:
 
 def _drop_large_components(mask: np.ndarray, largest: float) -> np.ndarray:
     """``mask`` without its 8-connected components of more than ``largest`` pixels."""
-    import cv2
-
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     too_large = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] > largest) + 1
     if len(too_large) == 0:
         return mask
@@ -483,8 +481,8 @@ class Segmentation:
     reference : (H, W) float32, the reference luminance ``P``.
     highlight_mask : (n, H, W) bool, the dilated highlight masks ``M_high``.
     diffuse : (n, H, W, C) float32, the highlight-free images ``D`` (hole-filled).
-    highlight : (n, H, W, C) float32, the highlight layers ``H = R - D`` (with ``D <= R``), zero outside
-        the masks.
+    highlight : (n, H, W, C) float32, the highlight layers ``H = R - D`` (with ``D <= R``),
+        zero outside the masks.
     lit : (n, H, W) bool, the shadow maps ``S`` (True = lit).
     """
 

@@ -24,6 +24,7 @@ from typing import Iterable
 
 import numpy as np
 
+from relume.parallel import counted, fork_map
 from relume.segmentation import pack_shadow_maps, unpack_shadow_maps
 from relume.sphere import barycentric_weights, edges, normalize, triangulate
 
@@ -283,7 +284,7 @@ def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight:
     e_flow = np.zeros(shape, np.float64)
     e_fade = np.zeros(shape, np.float64)
     try:
-        for flow_error, fade_error in _map_in_workers(_validation_errors, triples, workers):
+        for flow_error, fade_error in fork_map(_validation_errors, triples, workers, 4):
             e_flow += flow_error
             e_fade += fade_error
     finally:
@@ -295,17 +296,6 @@ def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight:
     flow_p = (margin * e_flow) ** sharpness
     return ((fade_p + floor) / (fade_p + flow_p + floor)).astype(np.float32)
 
-
-def _map_in_workers(task, items: list, workers: int):
-    """``map(task, items)`` in forked worker processes (in order), or here for one worker."""
-    if workers <= 1 or len(items) < 2:
-        yield from map(task, items)
-        return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-        yield from pool.map(task, items, chunksize=4)
 
 
 _LEVEL: dict = {}
@@ -323,21 +313,6 @@ def _edge_task(edge: tuple[int, int]):
     nonzero = np.flatnonzero(np.any(flat != 0, axis=1)).astype(np.int32)
     warning = info.warning if info.vanished else None
     return packed[0], nonzero, flat[nonzero].copy(), warning
-
-
-def _run_edges(pairs: list[tuple[int, int]], workers: int, bar):
-    if workers <= 1:
-        for pair in pairs:
-            yield _edge_task(pair)
-            bar.update()
-        return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-        for result in pool.map(_edge_task, pairs, chunksize=16):
-            yield result
-            bar.update()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -404,8 +379,8 @@ def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_par
                disable=None if progress else True)
     new_packed = []
     try:
-        for k, (packed, index, values, warning) in enumerate(_run_edges([tuple(p) for p in pairs],
-                                                                       workers, bar)):
+        for k, (packed, index, values, warning) in enumerate(
+                counted(fork_map(_edge_task, [tuple(p) for p in pairs], workers, 16), bar)):
             new_packed.append(packed)
             maps.highlight.indices.append(index)
             maps.highlight.values.append(values)
