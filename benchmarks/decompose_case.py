@@ -1,0 +1,70 @@
+"""Where does superres gain or lose against linear blending on one SynthRTI case?
+
+Synthesises the dense corners the 20 test lights need and renders them four ways: the
+reconstructed ``D`` (shadow reasoning, paper 6.1) or barycentric ``D``, each plus the upsampled
+``H`` (flow, with the trust map) or barycentric ``H``. ``Db+Hb`` is plain blending; the other
+rows isolate the shadow part and the highlight part. Prints PSNR / PSNR-highlights /
+PSNR-shadow-edges per variant and the per-image loss of each part, and writes
+``/tmp/exp/decomp_<case>.png`` (the test light where each part loses most).
+
+    python benchmarks/decompose_case.py Multi/Object2/material7
+"""
+import os
+os.makedirs('/tmp/exp', exist_ok=True)
+import sys, time, numpy as np, relume
+from relume.relight import fit
+from relume.pipeline import _prepared
+from relume.config import Config
+from relume.sphere import barycentric_weights, triangulate
+from relume.synthesis import measured_blurred_shadows, reconstruct, blurred_shadow, _interpolate
+from relume import evaluate as ev
+case = sys.argv[1]
+d = f'/work/shared/data/synthrti/{case}/'
+tr = relume.load(d + 'Dome'); te = relume.load(d + 'Test')
+cfg = Config()
+t0=time.time()
+seg, maps = _prepared(tr, cfg, 2)
+print("prep", time.time()-t0, "trust", None if maps.flow_trust is None else float(maps.flow_trust.mean()))
+peak = float(np.percentile(te.images, 99.9))
+hl = ev.highlight_regions(te.images, tr); se = ev.shadow_edge_regions(tr, te.directions)
+sbar = measured_blurred_shadows(maps, cfg.shadow_blur_neighbours)
+corners, weights = barycentric_weights(triangulate(maps.directions, False), te.directions)
+needed = sorted(set(int(k) for k in corners[weights > 1e-6].ravel()))
+n = tr.n
+comp = {}
+for k in needed:
+    if k < n:
+        comp[k] = dict(Dr=seg.diffuse[k], Db=seg.diffuse[k], Hf=seg.highlight[k], Hb=seg.highlight[k]); continue
+    tri, w = maps.triangle[k], maps.weights[k]
+    keep = w > 1e-6; c = tri[keep]; ww = w[keep] / w[keep].sum()
+    sk = blurred_shadow(maps, k, cfg.shadow_blur_neighbours)
+    reco = reconstruct(maps.directions[k], tri, w, sk, sbar, seg.diffuse, maps.directions[:n])
+    comp[k] = dict(Dr=reco.image, Db=_interpolate(seg.diffuse, c, ww), Hf=np.asarray(maps.highlight[k]),
+                   Hb=_interpolate(seg.highlight, c, ww))
+def render(dk, hk):
+    out = np.zeros((te.n,) + tr.shape, np.float32)
+    for q, (idx, w) in enumerate(zip(corners, weights)):
+        for k, wk in zip(idx, w):
+            if wk > 1e-6: out[q] += np.float32(wk) * (comp[int(k)][dk] + comp[int(k)][hk])
+    return out
+lin = fit(tr, 'linear').render(te.directions)
+f = lambda r: ' '.join(f"{r[k] if r[k] is not None else float('nan'):6.2f}" for k in ('psnr','psnr_highlights','psnr_shadow_edges'))
+print(f"{'linear':10s}", f(ev.score_method(lin, te, peak, hl, se, False)))
+for dk in ('Dr','Db'):
+    for hk in ('Hf','Hb'):
+        print(f"{dk}+{hk:7s}", f(ev.score_method(render(dk, hk), te, peak, hl, se, False)), flush=True)
+import matplotlib; matplotlib.use('Agg'); import matplotlib.pyplot as plt
+from relume.color import to_srgb8
+from relume.metrics import psnr_srgb8
+A = render('Dr','Hb'); B = render('Db','Hf'); L = render('Db','Hb')
+pa = np.array([psnr_srgb8(p,g) for p,g in zip(A, te.images)]); pb = np.array([psnr_srgb8(p,g) for p,g in zip(B, te.images)]); pl = np.array([psnr_srgb8(p,g) for p,g in zip(L, te.images)])
+print('D loss per image', np.round(pa-pl,2)); print('H loss per image', np.round(pb-pl,2))
+fig, ax = plt.subplots(2, 4, figsize=(20, 10))
+for row, (P, pp) in enumerate([(A, pa), (B, pb)]):
+    k = int(np.argmin(pp - pl))
+    err = lambda x: np.abs(to_srgb8(x).astype(float) - to_srgb8(te.images[k])).mean(-1)
+    ax[row,0].imshow(to_srgb8(te.images[k])); ax[row,0].set_title(f'truth {te.names[k]}')
+    ax[row,1].imshow(to_srgb8(P[k])); ax[row,1].set_title(['Dreco+Hbary','Dbary+Hflow'][row] + f' {pp[k]:.1f}')
+    ax[row,2].imshow(err(P[k]), vmax=60); ax[row,2].set_title('err')
+    ax[row,3].imshow(err(L[k]), vmax=60); ax[row,3].set_title(f'err linear-ish {pl[k]:.1f}')
+fig.tight_layout(); fig.savefig('/tmp/exp/decomp_%s.png' % case.replace('/','_'), dpi=60)
