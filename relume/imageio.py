@@ -253,8 +253,8 @@ def write_image(path: str | Path, image: np.ndarray, encoding: str = "srgb",
                 exr_half: bool = False, jpeg_quality: int = 95) -> None:
     """Write a linear image atomically; the format follows the file extension.
 
-    ``.exr`` (linear, float32 or half, ZIP compressed) and ``.tif`` (linear float32) keep the
-    values exactly; ``.png`` (16-bit) and ``.jpg`` (8-bit) are encoded with ``encoding`` and
+    ``.exr`` (linear; float32 uncompressed, half ZIP compressed) and ``.tif`` (linear
+    float32) keep the values exactly; ``.png`` (16-bit) and ``.jpg`` (8-bit) are encoded with ``encoding`` and
     clipped to [0, 1].
     """
     path = Path(path)
@@ -306,7 +306,11 @@ def _write_exr(tmp: Path, image: np.ndarray, half: bool) -> None:
         tuple(f"C{i}" for i in range(image.shape[2]))
     channels = {name: np.ascontiguousarray(image[..., i].astype(dtype))
                 for i, name in enumerate(names)}
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    # The low mantissa bits of float32 pixels are noise to zlib: ZIP saved 5 % of the size of
+    # a synthesised image at 9x the write time (1.09 vs 1.15 MB, 20.7 vs 2.3 ms, 453x211).
+    # Half floats do compress, so they keep ZIP.
+    compression = OpenEXR.ZIP_COMPRESSION if half else OpenEXR.NO_COMPRESSION
+    header = {"compression": compression, "type": OpenEXR.scanlineimage}
     with OpenEXR.File(header, channels) as exr:
         exr.write(str(tmp))
 

@@ -59,6 +59,7 @@ _HUBER_K = 1.345
 SLOPE_RIDGE = 1e-2      # relative ridge on degenerate band-1 SH coefficients (_fit_pixel)
 SPREAD_LIMIT = 0.02     # std of the sample directions (per axis) below which a slope is unknown
 _TUKEY_C = 4.685
+IRLS_TOLERANCE = 1e-3  # IRLS stops once no robust weight moves by more than this
 
 
 # ---------------------------------------------------------------------------------------------
@@ -157,11 +158,12 @@ def measured_blurred_shadows(maps, neighbours: int = 10) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 
 @njit(cache=True)
-def _solve4(a, b, out):  # pragma: no cover - numba
+def _solve4(a, b, out, m, r):  # pragma: no cover - numba
     """Solve the symmetric 4x4 system ``a x = b`` (b: (4, C)) by Gaussian elimination with
-    partial pivoting, into ``out``; False if a pivot is (relatively) tiny."""
-    m = a.copy()
-    r = b.copy()
+    partial pivoting, into ``out``; False if a pivot is (relatively) tiny. ``m`` (4, 4) and
+    ``r`` (4, C) are scratch buffers (no allocation in the per-pixel loop)."""
+    m[:, :] = a
+    r[:, :] = b
     n, c = r.shape
     scale = 0.0
     for i in range(n):
@@ -217,7 +219,7 @@ def _weighted_median(x, weights, n, order):  # pragma: no cover - numba
 @njit(cache=True)
 def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min_weight,
                min_samples, iterations, robust, lum, max_gain, out, yy, vv, prior, rw, resid,
-               order, a, b, coef, top):  # pragma: no cover - numba
+               order, a, b, coef, top, work_a, work_b):  # pragma: no cover - numba
     """The fit of one pixel ``p`` (see :func:`_sh_fit_kernel`); returns the code, writes
     ``out`` (C,). The other arguments after ``max_gain`` are scratch buffers."""
     n_cand = cand.shape[0]
@@ -287,7 +289,7 @@ def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min
             degenerate = max(0.0, 1.0 - variance / (SPREAD_LIMIT * SPREAD_LIMIT))
             a[u, u] += SLOPE_RIDGE * a00 * degenerate + 1e-9 * a00
         a[0, 0] += 1e-9 * a00
-        if not _solve4(a, b, coef):
+        if not _solve4(a, b, coef, work_a, work_b):
             break
         solved = True
         if it == iterations or robust == 2:
@@ -302,14 +304,19 @@ def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min
             resid[i] = abs(r)
         sigma = max(1.4826 * _weighted_median(resid, prior, count, order), floor)
         tukey = robust == 1 and it > 0  # Tukey after one Huber step (it needs a good start)
+        change = 0.0
         for i in range(count):
             r = resid[i]
             if tukey:
                 t = r / (_TUKEY_C * sigma)
-                rw[i] = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
+                new = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
             else:
                 lim = _HUBER_K * sigma
-                rw[i] = 1.0 if r <= lim else lim / r
+                new = 1.0 if r <= lim else lim / r
+            change = max(change, abs(new - rw[i]))
+            rw[i] = new
+        if it > 0 and change < IRLS_TOLERANCE:
+            break                       # the weights (hence the next solve) no longer move
     if not solved:
         return 0
     for c in range(channels):
@@ -350,10 +357,12 @@ def _sh_fit_kernel(pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_s
         coef = np.zeros((4, channels))
         top = np.empty(channels)
         out = np.zeros(channels)
+        work_a = np.empty((4, 4))
+        work_b = np.empty((4, channels))
         for q in range(chunk * _CHUNK, min((chunk + 1) * _CHUNK, pixels.shape[0])):
             code = _fit_pixel(pixels[q], cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
                               min_weight, min_samples, iterations, robust, lum, max_gain, out,
-                              yy, vv, prior, rw, resid, order, a, b, coef, top)
+                              yy, vv, prior, rw, resid, order, a, b, coef, top, work_a, work_b)
             ok[q] = code
             if code > 0:
                 for c in range(channels):
@@ -480,17 +489,19 @@ def _interpolate(diffuse: np.ndarray, corners: np.ndarray, weights: np.ndarray) 
     return out
 
 
-def _restricted(diffuse, corners, weights, sbar_c, lit_state, min_weight):
-    """Barycentric interpolation over the corners observed in the state only (their Sbar
-    above ``min_weight`` for lit, below ``1 - min_weight`` for shadowed), weights renormalised;
-    returns the image and where at least one corner qualifies."""
-    in_state = sbar_c > min_weight if lit_state else sbar_c < 1.0 - min_weight
-    wk = weights[:, None, None] * in_state
+def _restricted(diffuse, corners, weights, sbar_c, lit_state, min_weight, pixels):
+    """Barycentric interpolation at the flat ``pixels`` over the corners observed in the state
+    only (their Sbar above ``min_weight`` for lit, below ``1 - min_weight`` for shadowed),
+    weights renormalised; returns the values (Q, C) and where at least one corner qualifies."""
+    n, c = diffuse.shape[0], diffuse.shape[-1]
+    sbar_q = sbar_c.reshape(len(corners), -1)[:, pixels]
+    in_state = sbar_q > min_weight if lit_state else sbar_q < 1.0 - min_weight
+    wk = weights[:, None] * in_state
     total = wk.sum(axis=0)
     has = total > 0
     wk = np.divide(wk, total, out=np.zeros_like(wk), where=has).astype(np.float32)
-    image = np.einsum("khw,khwc->hwc", wk, diffuse[corners])
-    return image, has
+    samples = diffuse.reshape(n, -1, c)[np.asarray(corners)[:, None], pixels[None, :]]
+    return np.einsum("kq,kqc->qc", wk, samples), has
 
 
 def _hypothesis(lit_state: bool, needed: np.ndarray, reliable: np.ndarray, interp: np.ndarray,
@@ -504,24 +515,28 @@ def _hypothesis(lit_state: bool, needed: np.ndarray, reliable: np.ndarray, inter
     from a fit (``extrapolated``) and that lacked samples for the two-band fit (``short``)."""
     part = np.zeros_like(interp)
     direct = needed & reliable
-    part[direct] = interp[direct]
+    np.copyto(part, interp, where=direct[..., None])
     todo = np.flatnonzero(needed & ~reliable)
     values, code = sh_extrapolate(direction, todo, diffuse, sbar_measured, measured_directions,
                                   lit_state, **fit_options)
-    fitted = np.zeros_like(interp)
-    fitted.reshape(-1, fitted.shape[-1])[todo] = values
-    fit_code = np.zeros(needed.shape, dtype=np.int8)
-    fit_code.reshape(-1)[todo] = code
-    two_band = fit_code == 2
-    short = needed & ~reliable & ~two_band
+    two_band = code == 2
+    short = todo[~two_band]
     restricted, has = _restricted(diffuse, corners, weights, sbar_c, lit_state,
-                                  fit_options["min_weight"])
-    use_corners = short & has
-    band0 = short & ~has & (fit_code == 1)
-    part[two_band] = fitted[two_band]
-    part[use_corners] = restricted[use_corners]
-    part[band0] = fitted[band0]
-    return part, direct | two_band | use_corners | band0, two_band | band0, short
+                                  fit_options["min_weight"], short)
+    band0 = ~has & (code[~two_band] == 1)
+    flat = part.reshape(-1, part.shape[-1])
+    flat[todo[two_band]] = values[two_band]
+    flat[short[has]] = restricted[has]
+    flat[short[band0]] = values[~two_band][band0]
+    fitted = np.concatenate([todo[two_band], short[band0]])
+    done, extrapolated, short_mask = (np.zeros(needed.size, bool) for _ in range(3))
+    done[fitted] = True
+    done[short[has]] = True
+    extrapolated[fitted] = True
+    short_mask[short] = True
+    shape = needed.shape
+    return (part, direct | done.reshape(shape), extrapolated.reshape(shape),
+            short_mask.reshape(shape))
 
 
 def _fall_back(part, missing, other, other_done, interp) -> None:
