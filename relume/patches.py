@@ -51,7 +51,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.ndimage import minimum_filter
 
 _TINY = 1e-12          # <I, I> per unit weight below which the scale guard sets lam = 1
 
@@ -334,9 +333,33 @@ def candidate_centres(source_valid: np.ndarray, radius: int) -> np.ndarray:
     -------
     (S, Hs, Ws) bool, True where a window of radius ``radius`` centred there is a candidate.
     """
-    size = 2 * radius + 1
-    return minimum_filter(source_valid.astype(np.uint8), size=(1, size, size), mode="constant",
-                          cval=0).astype(bool)
+    valid = np.ascontiguousarray(np.asarray(source_valid, dtype=bool))
+    return _source_tables(np.zeros(valid.shape + (1,), np.float32), valid, int(radius))[1]
+
+
+@njit(cache=True)
+def _source_tables(sources, valid, r):  # pragma: no cover - numba
+    """The integral image ``bad`` (S, Hs + 1, Ws + 1) of the source pixels that may not be
+    copied (not ``valid`` or not finite in some channel), and ``ok`` (S, Hs, Ws): the centres
+    whose whole window of radius ``r`` is inside the source and free of them."""
+    n_src, height, width, channels = sources.shape
+    bad = np.zeros((n_src, height + 1, width + 1), np.int64)
+    for s in range(n_src):
+        for y in range(height):
+            row = 0
+            for x in range(width):
+                usable = valid[s, y, x]
+                for c in range(channels):
+                    usable = usable and np.isfinite(sources[s, y, x, c])
+                row += 0 if usable else 1
+                bad[s, y + 1, x + 1] = bad[s, y, x + 1] + row
+    ok = np.zeros((n_src, height, width), np.bool_)
+    for s in range(n_src):
+        for y in range(r, height - r):
+            for x in range(r, width - r):
+                ok[s, y, x] = (bad[s, y + r + 1, x + r + 1] - bad[s, y - r, x + r + 1]
+                               - bad[s, y + r + 1, x - r] + bad[s, y - r, x - r]) == 0
+    return bad, ok
 
 
 def _prepare(target, sources, radius, target_mask, target_weight, source_valid, locality):
@@ -356,10 +379,7 @@ def _prepare(target, sources, radius, target_mask, target_weight, source_valid, 
         raise ValueError("target_mask and target_weight must be (H, W) like the target")
     valid = (np.ones(sources.shape[:3], bool) if source_valid is None
              else np.asarray(source_valid, bool).reshape(sources.shape[:3]))
-    valid = valid & np.isfinite(sources).all(axis=-1)
-    ok = candidate_centres(valid, radius)
-    bad = np.zeros((valid.shape[0], valid.shape[1] + 1, valid.shape[2] + 1), np.int64)
-    bad[:, 1:, 1:] = (~valid).cumsum(1).cumsum(2)
+    bad, ok = _source_tables(sources, np.ascontiguousarray(valid), int(radius))
     size = 2 * radius + 1
     wsum = np.ascontiguousarray(
         _box_sum(tweight.astype(np.float64), size))   # target weights per (clipped) window
