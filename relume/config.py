@@ -32,6 +32,10 @@ class Config:
         rank quantile; our addition, see :func:`relume.segmentation.level_seeds`; factor 0
         turns it off).
     shadow_blur_neighbours : directions averaged into the blurred shadow maps (paper: 10).
+    shadow_sharpness_check : measure on the capture where its shadow maps are precise enough
+        to mix the hypotheses with the target's own shadow map instead of the blurred one
+        (our addition, see :func:`relume.synthesis.sharp_shadow_trust`); False: the blur
+        everywhere (paper).
     highlight_flow_check : measure on the capture where the optical flow interpolates the
         highlights better than a cross-fade and mix the two accordingly (our addition, see
         :func:`relume.upsampling.highlight_flow_trust`); False: the flow everywhere (paper).
@@ -51,6 +55,7 @@ class Config:
     shadow_level_quantile: float = 0.75
     shadow_level_factor: float = 0.75
     shadow_blur_neighbours: int = 10
+    shadow_sharpness_check: bool = True
     highlight_flow_check: bool = True
     levels: int = 2
     prior_window_radius: int = 3

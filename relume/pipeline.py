@@ -136,6 +136,7 @@ class RunSummary:
     resumed: list = dataclass_field(default_factory=list)
     reports: int = 0
     flow_trust: float | None = None
+    shadow_trust: float | None = None
     extrapolated_share: float = 0.0
     regularised_share: float = 0.0
 
@@ -147,6 +148,9 @@ class RunSummary:
         if self.flow_trust is not None:
             out.append(f"  highlight flow trusted on {100 * self.flow_trust:.1f}% of the image "
                        f"(mean weight; the rest is cross-faded)")
+        if self.shadow_trust is not None:
+            out.append(f"  sharp shadow maps trusted on {100 * self.shadow_trust:.1f}% of the image "
+                       f"(mean weight; the rest uses the paper's blurred maps)")
         out.append(f"  pixels extrapolated {100 * self.extrapolated_share:.2f}%, regularised by "
                    f"priors {100 * self.regularised_share:.2f}%")
         if self.reports:
@@ -196,7 +200,8 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
                   lambda: _load_maps(work))
     summary.synthesised = len(maps.directions) - field.n
     summary.reports = len(maps.reports)
-    summary.flow_trust = None if maps.flow_trust is None else float(maps.flow_trust.mean())
+    summary.flow_trust = _mean_or_none(maps.flow_trust)
+    summary.shadow_trust = _mean_or_none(maps.shadow_trust)
     if stop_after == "maps":
         return summary
     start = time.perf_counter()
@@ -211,6 +216,15 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
     for line in summary.lines():
         echo(line)
     return summary
+
+
+def _mean_or_none(image: np.ndarray | None, digits: int | None = None) -> float | None:
+    """Mean of an optional trust map (None stays None), rounded for files that must be
+    byte-identical across reruns."""
+    if image is None:
+        return None
+    mean = float(np.mean(image))
+    return mean if digits is None else round(mean, digits)
 
 
 def _stage(work: WorkFolder, name: str, summary: RunSummary, echo, compute, load):
@@ -256,16 +270,23 @@ def _upsample_maps(field, seg, levels, config, workers, progress, work: WorkFold
 def upsample_segmentation(field: ReflectanceField, seg, levels: int, config: Config,
                           workers: int = 1, progress: bool = False):
     """Paper section 5 on a segmented field: the flow-trust map of the highlight layers (when
-    ``config.highlight_flow_check``), then ``levels`` rounds of map upsampling."""
+    ``config.highlight_flow_check``), ``levels`` rounds of map upsampling, then the trust in
+    sharp shadow maps for synthesis (when ``config.shadow_sharpness_check``)."""
+    from relume.synthesis import measured_blurred_shadows, sharp_shadow_trust
     from relume.upsampling import highlight_flow_trust, upsample_maps
 
     trust = None
     if config.highlight_flow_check:
         trust = highlight_flow_trust(field.directions, seg.diffuse, seg.highlight,
                                      full_sphere=field.full_sphere, workers=workers)
-    return upsample_maps(field.directions, seg.lit, seg.highlight, levels=levels,
+    maps = upsample_maps(field.directions, seg.lit, seg.highlight, levels=levels,
                          full_sphere=field.full_sphere, workers=workers, progress=progress,
                          flow_trust=trust)
+    if config.shadow_sharpness_check:
+        sbar = measured_blurred_shadows(maps, config.shadow_blur_neighbours)
+        maps.shadow_trust = sharp_shadow_trust(field.directions, seg.lit, seg.diffuse, sbar,
+                                               full_sphere=field.full_sphere, workers=workers)
+    return maps
 
 
 def _load_maps(work: WorkFolder):
@@ -365,8 +386,8 @@ def field_description(field, maps, config: Config, levels: int, priors: bool, fm
         "config": config.to_dict(),
         "input": {"source": str(field.metadata.get("source", "")), "hash": field_hash(field),
                   "files": file_hashes(field)},
-        "highlight_flow_trust": (None if maps.flow_trust is None
-                                 else round(float(maps.flow_trust.mean()), 6)),
+        "highlight_flow_trust": _mean_or_none(maps.flow_trust, 6),
+        "sharp_shadow_trust": _mean_or_none(maps.shadow_trust, 6),
         "edge_reports": [{"level": r.level, "ends": [int(e) for e in r.ends],
                           "direction": int(r.direction), "message": r.message} for r in maps.reports],
         "lights": lights,
@@ -460,7 +481,8 @@ def predict_superres(train: ReflectanceField, directions: np.ndarray, priors: bo
             "regularised_share": float(shares[:, 1].mean()),
             "synthesised_images": len(synthesised), "dense_directions": len(maps.directions),
             "edge_reports": len(maps.reports),
-            "flow_trust": None if maps.flow_trust is None else float(maps.flow_trust.mean())}
+            "flow_trust": _mean_or_none(maps.flow_trust),
+            "shadow_trust": _mean_or_none(maps.shadow_trust)}
     return out, info
 
 

@@ -49,7 +49,9 @@ __all__ = [
     "regularise",
     "SynthesisStats",
     "sh_extrapolate",
+    "sharp_shadow_trust",
     "synthesise",
+    "target_shadow",
 ]
 
 #: Robust weight functions of the IRLS fit (kernel codes).
@@ -135,6 +137,18 @@ def blurred_shadow(maps, direction_or_index, neighbours: int = 10) -> np.ndarray
     q = np.asarray(direction_or_index)
     query = q.reshape(1) if q.ndim == 0 else q.reshape(1, 3)
     return blurred_shadows(maps, query, neighbours)[0]
+
+
+def target_shadow(maps, index: int, neighbours: int = 10) -> np.ndarray:
+    """``Sbar_k`` of upsampled direction ``index``: the blurred map, and where
+    ``maps.shadow_trust`` (:func:`sharp_shadow_trust`) trusts the capture's shadow maps,
+    ``T S_k + (1 - T) Sbar_k`` with ``S_k`` the direction's own binary map. (H, W) float32."""
+    blurred = blurred_shadow(maps, index, neighbours)
+    trust = getattr(maps, "shadow_trust", None)
+    if trust is None:
+        return blurred
+    own = maps.lit(index).astype(np.float32)
+    return (trust * own + (1.0 - trust) * blurred).astype(np.float32)
 
 
 def measured_blurred_shadows(maps, neighbours: int = 10) -> np.ndarray:
@@ -748,6 +762,123 @@ def _search_tile(current, sources, centres, core, box, index, ys, xs, radius, it
 
 
 # ---------------------------------------------------------------------------------------------
+# Where the capture allows sharp shadow maps (our addition to paper 6.1)
+# ---------------------------------------------------------------------------------------------
+
+_SHARPNESS: dict = {}
+
+
+def _sharpness_errors(triple):
+    """Per-pixel sRGB luminance errors at one validation direction ``m`` of the reconstruction
+    from its two neighbours with the sharp and with the blurred predicted shadow map."""
+    from relume.color import linear_to_srgb as encode, luminance
+    from relume.levelset import blend_shadow_maps
+
+    i, m, j, t = triple
+    s = _SHARPNESS
+    lit, sbar, diffuse, directions = s["lit"], s["sbar"], s["diffuse"], s["directions"]
+    sharp = blend_shadow_maps(lit[i], lit[j]).astype(np.float32)
+    blurred = (lit[i].astype(np.float32) + sharp + lit[j]) / 3.0
+    truth = encode(luminance(np.asarray(diffuse[m], np.float32)))
+    own = sbar[m].copy()
+    sbar[m] = 0.5        # m's own samples are neither lit nor shadowed enough to be fitted
+    try:
+        errors = []
+        for sbar_m in (sharp, blurred):
+            reco = reconstruct(directions[m], np.array([i, j, i]), np.array([1.0 - t, t, 0.0]),
+                               sbar_m, sbar, diffuse, directions, **s["options"])
+            errors.append(np.abs(encode(luminance(reco.image)) - truth))
+    finally:
+        sbar[m] = own
+    return errors
+
+
+def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndarray,
+                       sbar_measured: np.ndarray, full_sphere: bool = False,
+                       sigma: float = 8.0, sharpness: float = 4.0, margin: float = 1.5,
+                       evidence: float = 1e-4, t_range: tuple[float, float] = (0.4, 0.6),
+                       workers: int = 1, reconstruct_options: dict | None = None) -> np.ndarray:
+    """Where this capture's shadow maps are precise enough to be used without the blur.
+
+    Our addition to paper 6.1. The paper mixes the two hypotheses with ``Sbar_k``, the mean
+    shadow map of the 10 nearest upsampled directions, because "the shadow maps are binary and
+    possibly imprecise". Where they are precise the blur only softens hard shadow edges: on
+    the analytic scene (230 lights, shadow maps 1.5 % wrong against the renderer's truth)
+    ``Sbar_k = S_k`` gives +2.5 dB PSNR and a 25 % lower temporal error on the light path,
+    while on SynthRTI Multi/Object2 (49 lights) it loses 0.3-0.5 dB against the blur. The
+    capture can tell which: every measured ``m`` between two neighbours ``i, j``
+    (:func:`relume.upsampling.validation_triples` with ``t`` in ``t_range``, so that the
+    level-set midpoint stands for ``m``) gets the predicted shadow map
+    ``S = blend(S_i, S_j)`` (:func:`relume.levelset.blend_shadow_maps`), and ``D_m`` is
+    reconstructed from ``i, j`` (:func:`reconstruct`, ``m``'s own samples excluded) twice:
+    with ``Sbar_m = S`` (sharp) and with ``(S_i + S + S_j) / 3`` (the blur: at the validation
+    edges, twice the capture's spacing, the 10 nearest upsampled directions reach about as
+    far as the two ends). The sRGB luminance errors against ``D_m``, summed over all ``m`` and
+    blurred with a Gaussian of ``sigma`` px, give ``E_sharp`` and ``E_blur``; the trust is
+
+        ``T = E_blur^p / (E_blur^p + (b E_sharp)^p + e^p)``,  ``p = sharpness``, ``b = margin``,
+
+    1 where the sharp map is clearly better, 0 (the paper's blur) where it is worse or where
+    there is no evidence (both errors below ``e = evidence * count``). Synthesis then uses
+    ``Sbar_k = T S_k + (1 - T) Sbar_k`` (:func:`target_shadow`). The margin ``b`` favours the
+    paper's blur. Measured without priors (``superres-nopriors``; PSNR, shadow-edge PSNR, and
+    the temporal error on the path; linear blending: path 28.28 / 20.49 / 0.00309,
+    material3 26.17 / 24.41, material7 23.38 / 22.92):
+
+    ==================  =====================  ==================  ==================
+    b                   analytic path          SynthRTI M/O2/m3    SynthRTI M/O2/m7
+    ==================  =====================  ==================  ==================
+    blur everywhere     31.18 / 23.57 / .00258  26.72 / 25.23       23.60 / 23.17
+    sharp everywhere    33.69 / 26.12 / .00194  26.22 / 24.37       23.31 / 22.72
+    1   (T .90/.56/.52) 33.72 / 26.16 / .00196  26.58 / 24.99       23.52 / 23.05
+    1.5 (T .68/.20/.18) 33.41 / 25.84 / .00205  26.70 / 25.18       23.59 / 23.15
+    2   (T .43/.08/.07) 32.69 / 25.11 / .00221  26.72 / 25.22       23.60 / 23.17
+    ==================  =====================  ==================  ==================
+
+    Parameters
+    ----------
+    directions : (n, 3) measured light directions.
+    lit : (n, H, W) bool shadow maps of the segmentation.
+    diffuse : (n, H, W, C) highlight-free measured images ``D``.
+    sbar_measured : (n, H, W) :func:`measured_blurred_shadows` of the upsampled maps.
+    full_sphere : light-stage triangulation.
+    sigma, sharpness, margin, evidence : see above (defaults 8 px, 4, 1.5, 1e-4).
+    t_range : positions of ``m`` on its validation edge that count.
+    workers : processes.
+    reconstruct_options : keyword arguments of :func:`reconstruct`.
+
+    Returns (H, W) float32 in [0, 1].
+    """
+    import cv2
+
+    from relume.parallel import fork_map
+    from relume.upsampling import validation_triples
+
+    triples = [tr for tr in validation_triples(directions, full_sphere)
+               if t_range[0] <= tr[3] <= t_range[1] and (lit[tr[0]] != lit[tr[2]]).any()]
+    shape = np.asarray(lit[0]).shape
+    if not triples:
+        return np.zeros(shape, np.float32)
+    _SHARPNESS.update(lit=np.asarray(lit, bool), sbar=np.array(sbar_measured, np.float32),
+                      diffuse=np.asarray(diffuse, np.float32),
+                      directions=np.asarray(directions, np.float64),
+                      options=dict(reconstruct_options or {}))
+    e_sharp = np.zeros(shape, np.float64)
+    e_blur = np.zeros(shape, np.float64)
+    try:
+        for sharp_error, blur_error in fork_map(_sharpness_errors, triples, workers, 4):
+            e_sharp += sharp_error
+            e_blur += blur_error
+    finally:
+        _SHARPNESS.clear()
+    e_sharp = cv2.GaussianBlur(e_sharp, (0, 0), sigma)
+    e_blur = cv2.GaussianBlur(e_blur, (0, 0), sigma)
+    floor = (evidence * len(triples)) ** sharpness
+    blur_p = e_blur ** sharpness
+    return (blur_p / (blur_p + (margin * e_sharp) ** sharpness + floor)).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
 # The whole of section 6 for one target
 # ---------------------------------------------------------------------------------------------
 
@@ -792,12 +923,14 @@ def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
         own ``D + H`` up to the blurring of ``Sbar``).
     maps : relume.upsampling.UpsampledMaps.
     diffuse : (n, H, W, C) highlight-free measured images ``D``.
-    sbar_measured : (n, H, W) from :func:`measured_blurred_shadows` (with the same
-        ``neighbours``).
+    sbar_measured : (n, H, W) from :func:`measured_blurred_shadows` (with
+        ``config.shadow_blur_neighbours``).
     priors : run the regularisation of paper 6.2.
     neighbours : directions averaged into ``Sbar_k``; default ``config.shadow_blur_neighbours``
         (the paper's 10).
-    sbar_k : optional precomputed ``Sbar_k``.
+    sbar_k : optional precomputed ``Sbar_k``. Computed here it is the blurred map, mixed with
+        the target's own map by ``maps.shadow_trust`` where that is set
+        (:func:`sharp_shadow_trust`).
     prior_count : number of neighbouring measured images used as priors.
     config : relume.config.Config (defaults when None): ``shadow_blur_neighbours``,
         ``prior_window_radius``, ``prior_iterations`` and ``seed`` (the patch search of
@@ -815,7 +948,7 @@ def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
     if neighbours is None:
         neighbours = config.shadow_blur_neighbours
     if sbar_k is None:
-        sbar_k = blurred_shadow(maps, int(index), neighbours)
+        sbar_k = target_shadow(maps, int(index), neighbours)
     n = maps.n_measured
     reco = reconstruct(maps.directions[index], maps.triangle[index], maps.weights[index],
                        sbar_k, sbar_measured, diffuse, maps.directions[:n],

@@ -101,6 +101,9 @@ class UpsampledMaps:
     reports : the edges whose shadows vanished or shrank in the blend.
     flow_trust : (H, W) float32 weight of the flow against the cross-fade of the highlight
         layers (:func:`highlight_flow_trust`), or None when the flow was used everywhere.
+    shadow_trust : (H, W) float32 weight of the sharp shadow maps against the blurred ones in
+        synthesis (:func:`relume.synthesis.sharp_shadow_trust`), or None for the blur
+        everywhere.
     """
 
     directions: np.ndarray
@@ -113,6 +116,7 @@ class UpsampledMaps:
     weights: np.ndarray
     reports: list[EdgeReport]
     flow_trust: np.ndarray | None = None
+    shadow_trust: np.ndarray | None = None
 
     @property
     def n_measured(self) -> int:
@@ -444,8 +448,17 @@ def save_upsampled(maps: UpsampledMaps, path) -> None:
                      highlight_values=_concat(maps.highlight.values, np.float32,
                                               (0, maps.image_shape[2])),
                      reports=np.asarray(json.dumps(reports)),
-                     flow_trust=(np.zeros((0, 0), np.float32) if maps.flow_trust is None
-                                 else maps.flow_trust))
+                     flow_trust=_optional_map(maps.flow_trust),
+                     shadow_trust=_optional_map(maps.shadow_trust))
+
+
+def _optional_map(image: np.ndarray | None) -> np.ndarray:
+    return np.zeros((0, 0), np.float32) if image is None else image
+
+
+def _read_optional_map(data, name: str) -> np.ndarray | None:
+    image = data[name] if name in data.files else np.zeros((0, 0))
+    return image if image.size else None
 
 
 def _concat(parts: list[np.ndarray], dtype, empty_shape) -> np.ndarray:
@@ -464,7 +477,7 @@ def load_upsampled(path) -> UpsampledMaps:
                               [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])])
         reports = [EdgeReport(r["level"], tuple(r["ends"]), r["direction"], r["message"])
                    for r in json.loads(str(data["reports"]))]
-        trust = data["flow_trust"] if "flow_trust" in data.files else np.zeros((0, 0))
         return UpsampledMaps(data["directions"], data["level"], data["parents"], data["lit_packed"],
                              layers, shape, data["triangle"], data["weights"], reports,
-                             trust if trust.size else None)
+                             _read_optional_map(data, "flow_trust"),
+                             _read_optional_map(data, "shadow_trust"))

@@ -47,6 +47,8 @@ def test_output_is_a_capture_with_its_description(capture, full_run) -> None:
     assert description["encoding"] == "linear" and description["input"]["hash"]
     assert "seconds" not in json.dumps(description)  # timings only in the log
     assert 0.0 <= description["highlight_flow_trust"] <= 1.0
+    assert 0.0 <= description["sharp_shadow_trust"] <= 1.0
+    assert description["config"]["shadow_sharpness_check"] is True
     assert description["config"]["highlight_flow_check"] is True
     np.testing.assert_array_equal(dense.images[:capture.n], capture.images)  # measured kept exactly
     assert np.all(np.isfinite(dense.images)) and dense.images.min() >= 0

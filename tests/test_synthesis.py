@@ -147,6 +147,9 @@ class _Maps:
     def lit_all(self, indices=None):
         return self._lit if indices is None else self._lit[np.asarray(indices)]
 
+    def lit(self, i):
+        return self._lit[i]
+
 
 def test_blurred_shadow_is_mean_of_nearest_maps():
     d = dome_directions(60)
@@ -267,3 +270,53 @@ def test_synthesise_stats_and_config():
     expected = sum(wi * diffuse[i] for i, wi in zip(maps.triangle[k], maps.weights[k]))
     np.testing.assert_allclose(image, expected, atol=1e-6)     # all lit: plain interpolation
     assert stats.extrapolated_share == 0 and stats.regularised_share == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Where the capture allows sharp shadow maps (our addition to 6.1)
+# ---------------------------------------------------------------------------------------------
+
+def _moving_shadow_edge(jump: bool, size: int = 48):
+    """A vertical shadow edge: pixels left of ``x0`` are in shadow. ``x0`` follows the light
+    (a straight edge that translates, which the level-set midpoint reproduces) or jumps to a
+    random place for every light (shadow maps that say nothing about the next light)."""
+    from relume.synthetic import ring_directions
+
+    directions = ring_directions([30, 45, 60, 75], [12, 12, 12, 12])
+    rng = np.random.default_rng(5)
+    xx = np.arange(size, dtype=np.float32)[None, :].repeat(size, axis=0)
+    lit = np.zeros((len(directions), size, size), bool)
+    diffuse = np.zeros((len(directions), size, size, 3), np.float32)
+    for i, d in enumerate(directions):
+        x0 = rng.uniform(8, size - 8) if jump else size / 2 + 16 * d[0]
+        lit[i] = xx >= x0
+        diffuse[i] = np.where(lit[i], 0.3 + 0.5 * d[2], 0.02)[..., None]
+    return directions, lit, diffuse
+
+
+def test_sharp_shadows_trusted_where_the_edge_moves_smoothly_not_where_it_jumps():
+    from relume.synthesis import sharp_shadow_trust
+
+    trust = {}
+    for jump in (False, True):
+        directions, lit, diffuse = _moving_shadow_edge(jump)
+        sbar = np.mean([np.roll(lit, s, axis=0) for s in (-1, 0, 1)], axis=0).astype(np.float32)
+        trust[jump] = sharp_shadow_trust(directions, lit, diffuse, sbar)
+    assert trust[False].shape == (48, 48) and 0 <= trust[True].min() and trust[False].max() <= 1
+    band = np.s_[8:40, 12:36]            # where the edges pass
+    assert trust[False][band].mean() > 0.7
+    assert trust[True][band].mean() < 0.3
+
+
+def test_target_shadow_mixes_own_and_blurred_maps_by_the_trust():
+    from relume.synthesis import target_shadow
+
+    d = dome_directions(30)
+    lit = np.random.default_rng(2).uniform(size=(30, 6, 5)) > 0.5
+    maps = _Maps(d, lit, 20)
+    blurred = blurred_shadow(maps, 7)
+    np.testing.assert_array_equal(target_shadow(maps, 7), blurred)        # no trust: the paper
+    maps.shadow_trust = np.zeros((6, 5), np.float32)
+    np.testing.assert_allclose(target_shadow(maps, 7), blurred, atol=1e-7)
+    maps.shadow_trust = np.ones((6, 5), np.float32)
+    np.testing.assert_array_equal(target_shadow(maps, 7), lit[7].astype(np.float32))
