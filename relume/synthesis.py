@@ -16,6 +16,10 @@ For a target direction ``k`` of the upsampled set the image is made in three ste
 3. **Highlights**: the warped highlight layer ``H_k`` of the upsampled maps is added
    (:func:`synthesise`).
 
+Where the capture shows that its shadow maps are precise (:func:`sharp_shadow_trust`, our
+addition), ``Sbar_k`` leans towards the target's own binary map ``S_k``
+(:func:`target_shadow`), which keeps hard shadow edges hard.
+
 The 10 of the blur is the paper's number for its density (two subdivision levels, ~15
 upsampled directions per measured one): it covers about two thirds of a measured triangle.
 With one level (~4 per measured direction) the same extent is ~3 neighbours; 10 then blurs

@@ -272,8 +272,8 @@ def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight:
     flow_params : :class:`relume.flow.FlowParameters` (defaults when None).
     sigma : Gaussian blur (px) of the summed errors (default 8).
     sharpness : exponent ``p`` (default 4).
-    margin : factor ``b`` on the flow's error (default 1.5).
-    evidence : per-validation error (sRGB units) below which the flow is kept (default 0.02).
+    margin : factor ``b`` on the flow's error (default 2).
+    evidence : per-validation error (sRGB units) below which the flow is kept (default 1e-4).
     workers : processes for the validation flows.
 
     Returns (H, W) float32 in [0, 1].
