@@ -853,10 +853,7 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
 
     Returns (H, W) float32 in [0, 1].
     """
-    import cv2
-
-    from relume.parallel import fork_map
-    from relume.upsampling import validation_triples
+    from relume.upsampling import validation_error_sums, validation_triples
 
     triples = [tr for tr in validation_triples(directions, full_sphere)
                if t_range[0] <= tr[3] <= t_range[1] and (lit[tr[0]] != lit[tr[2]]).any()]
@@ -867,16 +864,10 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
                       diffuse=np.asarray(diffuse, np.float32),
                       directions=np.asarray(directions, np.float64),
                       options=dict(reconstruct_options or {}))
-    e_sharp = np.zeros(shape, np.float64)
-    e_blur = np.zeros(shape, np.float64)
     try:
-        for sharp_error, blur_error in fork_map(_sharpness_errors, triples, workers, 4):
-            e_sharp += sharp_error
-            e_blur += blur_error
+        e_sharp, e_blur = validation_error_sums(_sharpness_errors, triples, shape, sigma, workers)
     finally:
         _SHARPNESS.clear()
-    e_sharp = cv2.GaussianBlur(e_sharp, (0, 0), sigma)
-    e_blur = cv2.GaussianBlur(e_blur, (0, 0), sigma)
     floor = (evidence * len(triples)) ** sharpness
     blur_p = e_blur ** sharpness
     return (blur_p / (blur_p + (margin * e_sharp) ** sharpness + floor)).astype(np.float32)

@@ -204,6 +204,20 @@ def validation_triples(directions: np.ndarray, full_sphere: bool = False,
     return triples
 
 
+def validation_error_sums(task, triples, shape: tuple[int, int], sigma: float, workers: int = 1
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Run ``task`` (a triple -> two (H, W) per-pixel error maps of two ways to predict the
+    validation direction) over ``triples`` in worker processes; returns both error maps summed
+    over the triples and blurred with a Gaussian of ``sigma`` px (float64)."""
+    import cv2
+
+    sums = [np.zeros(shape, np.float64), np.zeros(shape, np.float64)]
+    for errors in fork_map(task, triples, workers, 4):
+        for total, error in zip(sums, errors):
+            total += error
+    return tuple(cv2.GaussianBlur(total, (0, 0), sigma) for total in sums)
+
+
 _TRUST: dict = {}
 
 
@@ -278,23 +292,15 @@ def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight:
 
     Returns (H, W) float32 in [0, 1].
     """
-    import cv2
-
     triples = validation_triples(directions, full_sphere)
     shape = np.asarray(diffuse[0]).shape[:2]
     if not triples:
         return np.ones(shape, np.float32)
     _TRUST.update(diffuse=diffuse, highlight=highlight, params=flow_params)
-    e_flow = np.zeros(shape, np.float64)
-    e_fade = np.zeros(shape, np.float64)
     try:
-        for flow_error, fade_error in fork_map(_validation_errors, triples, workers, 4):
-            e_flow += flow_error
-            e_fade += fade_error
+        e_flow, e_fade = validation_error_sums(_validation_errors, triples, shape, sigma, workers)
     finally:
         _TRUST.clear()
-    e_flow = cv2.GaussianBlur(e_flow, (0, 0), sigma)
-    e_fade = cv2.GaussianBlur(e_fade, (0, 0), sigma)
     floor = (evidence * len(triples)) ** sharpness
     fade_p = e_fade ** sharpness
     flow_p = (margin * e_flow) ** sharpness
