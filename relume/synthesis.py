@@ -860,14 +860,11 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
     shape = np.asarray(lit[0]).shape
     if not triples:
         return np.zeros(shape, np.float32)
-    _SHARPNESS.update(lit=np.asarray(lit, bool), sbar=np.array(sbar_measured, np.float32),
-                      diffuse=np.asarray(diffuse, np.float32),
-                      directions=np.asarray(directions, np.float64),
-                      options=dict(reconstruct_options or {}))
-    try:
-        e_sharp, e_blur = validation_error_sums(_sharpness_errors, triples, shape, sigma, workers)
-    finally:
-        _SHARPNESS.clear()
+    e_sharp, e_blur = validation_error_sums(
+        _sharpness_errors, triples, shape, sigma, workers, _SHARPNESS,
+        lit=np.asarray(lit, bool), sbar=np.array(sbar_measured, np.float32),
+        diffuse=np.asarray(diffuse, np.float32), directions=np.asarray(directions, np.float64),
+        options=dict(reconstruct_options or {}))
     floor = (evidence * len(triples)) ** sharpness
     blur_p = e_blur ** sharpness
     return (blur_p / (blur_p + (margin * e_sharp) ** sharpness + floor)).astype(np.float32)

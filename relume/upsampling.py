@@ -204,17 +204,22 @@ def validation_triples(directions: np.ndarray, full_sphere: bool = False,
     return triples
 
 
-def validation_error_sums(task, triples, shape: tuple[int, int], sigma: float, workers: int = 1
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def validation_error_sums(task, triples, shape: tuple[int, int], sigma: float, workers: int,
+                          shared: dict, **inputs) -> tuple[np.ndarray, np.ndarray]:
     """Run ``task`` (a triple -> two (H, W) per-pixel error maps of two ways to predict the
-    validation direction) over ``triples`` in worker processes; returns both error maps summed
-    over the triples and blurred with a Gaussian of ``sigma`` px (float64)."""
+    validation direction) over ``triples`` in worker processes, which see ``inputs`` in the
+    module dict ``shared`` (emptied afterwards); returns both error maps summed over the
+    triples and blurred with a Gaussian of ``sigma`` px (float64)."""
     import cv2
 
     sums = [np.zeros(shape, np.float64), np.zeros(shape, np.float64)]
-    for errors in fork_map(task, triples, workers, 4):
-        for total, error in zip(sums, errors):
-            total += error
+    shared.update(inputs)
+    try:
+        for errors in fork_map(task, triples, workers, 4):
+            for total, error in zip(sums, errors):
+                total += error
+    finally:
+        shared.clear()
     return tuple(cv2.GaussianBlur(total, (0, 0), sigma) for total in sums)
 
 
@@ -296,11 +301,9 @@ def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight:
     shape = np.asarray(diffuse[0]).shape[:2]
     if not triples:
         return np.ones(shape, np.float32)
-    _TRUST.update(diffuse=diffuse, highlight=highlight, params=flow_params)
-    try:
-        e_flow, e_fade = validation_error_sums(_validation_errors, triples, shape, sigma, workers)
-    finally:
-        _TRUST.clear()
+    e_flow, e_fade = validation_error_sums(_validation_errors, triples, shape, sigma, workers,
+                                           _TRUST, diffuse=diffuse, highlight=highlight,
+                                           params=flow_params)
     floor = (evidence * len(triples)) ** sharpness
     fade_p = e_fade ** sharpness
     flow_p = (margin * e_flow) ** sharpness
