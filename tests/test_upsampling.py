@@ -146,3 +146,22 @@ def test_zero_trust_gives_the_cross_fade():
         a, b = maps.parents[k]
         np.testing.assert_allclose(maps.highlight[k], 0.5 * (highlight[a] + highlight[b]), atol=1e-6)
     assert maps.flow_trust is not None
+
+
+def test_saved_maps_keep_both_trust_maps(tmp_path):
+    directions, diffuse, highlight = _moving_highlights(teleport=False)
+    lit = np.ones(highlight.shape[:3], bool)
+    lit[:, :, :20] = False
+    flow_trust = np.linspace(0, 1, 64 * 64, dtype=np.float32).reshape(64, 64)
+    maps = up.upsample_maps(directions, lit, highlight, levels=1, flow_trust=flow_trust)
+    maps.shadow_trust = flow_trust[::-1].copy()
+    up.save_upsampled(maps, tmp_path / "maps.npz")
+    loaded = up.load_upsampled(tmp_path / "maps.npz")
+    np.testing.assert_array_equal(loaded.flow_trust, flow_trust)
+    np.testing.assert_array_equal(loaded.shadow_trust, maps.shadow_trust)
+    np.testing.assert_array_equal(loaded.lit_packed, maps.lit_packed)
+    np.testing.assert_array_equal(loaded.directions, maps.directions)
+    maps.flow_trust = maps.shadow_trust = None
+    up.save_upsampled(maps, tmp_path / "none.npz")
+    loaded = up.load_upsampled(tmp_path / "none.npz")
+    assert loaded.flow_trust is None and loaded.shadow_trust is None
