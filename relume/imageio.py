@@ -254,8 +254,8 @@ def write_image(path: str | Path, image: np.ndarray, encoding: str = "srgb",
     """Write a linear image atomically; the format follows the file extension.
 
     ``.exr`` (linear; float32 uncompressed, half ZIP compressed) and ``.tif`` (linear
-    float32) keep the values exactly; ``.png`` (16-bit) and ``.jpg`` (8-bit) are encoded with ``encoding`` and
-    clipped to [0, 1].
+    float32) keep the values exactly; ``.png`` (16-bit) and ``.jpg`` (8-bit) are encoded with
+    ``encoding`` and clipped to [0, 1].
     """
     path = Path(path)
     image = np.asarray(image, dtype=np.float32)

@@ -148,11 +148,10 @@ def target_shadow(maps, index: int, neighbours: int = 10) -> np.ndarray:
     ``maps.shadow_trust`` (:func:`sharp_shadow_trust`) trusts the capture's shadow maps,
     ``T S_k + (1 - T) Sbar_k`` with ``S_k`` the direction's own binary map. (H, W) float32."""
     blurred = blurred_shadow(maps, index, neighbours)
-    trust = getattr(maps, "shadow_trust", None)
-    if trust is None:
+    if maps.shadow_trust is None:
         return blurred
     own = maps.lit(index).astype(np.float32)
-    return (trust * own + (1.0 - trust) * blurred).astype(np.float32)
+    return (maps.shadow_trust * own + (1.0 - maps.shadow_trust) * blurred).astype(np.float32)
 
 
 def measured_blurred_shadows(maps, neighbours: int = 10) -> np.ndarray:

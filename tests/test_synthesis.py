@@ -143,6 +143,7 @@ class _Maps:
         self.image_shape = lit.shape[1:] + (3,)
         self.level = np.where(np.arange(len(directions)) < n_measured, 0, 1)
         self.n_measured = n_measured
+        self.shadow_trust = None
 
     def lit_all(self, indices=None):
         return self._lit if indices is None else self._lit[np.asarray(indices)]
