@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -124,9 +122,7 @@ def test_rendered_glossy_highlight_half_way():
 
 def test_empty_maps_are_fast_zeros():
     zeros = np.zeros((211, 453, 3), np.float32)
-    start = time.perf_counter()
-    out = interpolate_highlights(zeros, zeros)
-    assert time.perf_counter() - start < 0.05
+    out = interpolate_highlights(zeros, zeros)      # its speed: benchmarks/kernel_speed.py
     assert out.shape == zeros.shape and out.dtype == np.float32 and not out.any()
 
 

@@ -10,8 +10,6 @@ the mid-line itself for gaps up to a few sigma and degrades beyond.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -202,21 +200,3 @@ def test_rendered_cast_shadows_at_the_midpoint_direction():
     binary = max(iou(~(lit_i | lit_j) & plane, truth), iou(~(lit_i & lit_j) & plane, truth))
     assert info.converged and not info.vanished
     assert ls >= 0.85 and ls >= binary + 0.05
-
-
-def test_time_per_edge():
-    """453 x 211 maps, a 40 px shadow moving 10 px (plus two fixed shadows): measured ~2.5 ms
-    on the 2-core development machine; the target is 0.1 s."""
-    shape = (211, 453)
-    lit_i = ~ellipse(shape, 100, 200, 20)
-    lit_j = ~ellipse(shape, 100, 210, 20)
-    fixed = ellipse(shape, 40, 60, 15) | ellipse(shape, 150, 380, 15)
-    lit_i &= ~fixed
-    lit_j &= ~fixed
-    blend_shadow_maps(lit_i, lit_j)                       # compile / load the numba cache
-    best = np.inf
-    for _ in range(3):
-        t = time.perf_counter()
-        blend_shadow_maps(lit_i, lit_j, return_info=True)
-        best = min(best, time.perf_counter() - t)
-    assert best < 0.1

@@ -130,14 +130,17 @@ def test_full_sphere_weights_cover_the_sphere():
     np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
 
 
-def test_many_queries_are_fast():
-    import time
+def test_many_queries_on_the_dense_mesh():
+    """50,000 queries on the 230 -> ~3500 mesh (its speed is a row of
+    benchmarks/kernel_speed.py): every query above the horizon gets a convex combination of one facet."""
     d = sphere.subdivide_directions(sphere.fibonacci_cap(230, DOME_HALF_ANGLE), 2)
     t = sphere.triangulate(d)
     q = sphere.fibonacci_cap(50000)
-    start = time.perf_counter()
-    sphere.barycentric_weights(t, q)
-    assert time.perf_counter() - start < 5.0
+    idx, w = sphere.barycentric_weights(t, q)
+    assert idx.shape == (50000, 3) and np.all(w >= -1e-9)
+    total = w.sum(axis=1)
+    above = q[:, 2] > 1e-6                        # on the horizon a dome contributes nothing
+    np.testing.assert_allclose(total[above], 1.0, atol=1e-9)
 
 
 def test_nearest_directions(dome230):

@@ -138,12 +138,25 @@ def test_highlight_mask_ignores_bright_texture(small):
     assert r.highlight.any()
 
 
+# The renderer's chunk invariance is toleranced, not exact (docs/reproducibility.md): numpy's
+# vectorised kernels and BLAS may group a sum differently for another chunk shape, which moves
+# float32 values by a few ulps (seen: 81 of 32,256 values by up to 7.7e-7 on one CPU).
+CHUNK_RTOL, CHUNK_ATOL = 1e-5, 1e-6
+CHUNK_MASK_SHARE = 1e-3   # boolean maps thresholded from those floats may flip at exact ties
+
+
 def test_deterministic_and_chunk_invariant():
     dirs = dome_directions(7)
     a = render(default_scene(48, 32, seed=3), dirs, noise_sigma=0.01, noise_seed=5, chunk=3)
+    again = render(default_scene(48, 32, seed=3), dirs, noise_sigma=0.01, noise_seed=5, chunk=3)
     b = render(default_scene(48, 32, seed=3), dirs, noise_sigma=0.01, noise_seed=5, chunk=8)
     for name in OUTPUTS:
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        first, rerun, other = getattr(a, name), getattr(again, name), getattr(b, name)
+        np.testing.assert_array_equal(first, rerun)          # same call: exact
+        if first.dtype == bool:
+            assert np.mean(first != other) <= CHUNK_MASK_SHARE, name
+        else:
+            np.testing.assert_allclose(first, other, rtol=CHUNK_RTOL, atol=CHUNK_ATOL, err_msg=name)
     c = render(default_scene(48, 32, seed=4), dirs, outputs=("images",))
     assert not np.array_equal(c.images, render(default_scene(48, 32, seed=3), dirs,
                                                outputs=("images",)).images)
