@@ -1,11 +1,20 @@
-"""Errors that explain themselves: what is wrong, where (file and line) and the fix."""
+"""Errors that explain themselves: what is wrong, where (file and line) and the fix.
+
+Every error a user can fix derives from :class:`UserError`; the command line prints its message
+and exits with status 2. Anything else is a bug in relume: exit status 1 with the traceback.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 
-class CaptureError(ValueError):
+class UserError(Exception):
+    """Something the user must fix: the capture, the configuration, an option or an output
+    path. The command line prints the message as it is and exits with status 2."""
+
+
+class CaptureError(UserError, ValueError):
     """A capture (light file, images, store) cannot be used as it is.
 
     The message names the file, the line where there is one, what is wrong and how to fix it,
@@ -27,5 +36,15 @@ class CaptureError(ValueError):
         super().__init__(message)
 
 
-class ModelError(ValueError):
+class ModelError(UserError, ValueError):
     """A relighting model cannot be used with this capture (e.g. PTM on a full sphere)."""
+
+
+class ConfigError(UserError, ValueError):
+    """A configuration value or file is not valid. The message names the key, the value and
+    what is allowed (and the file, when the value came from one)."""
+
+
+class OptionError(UserError, ValueError):
+    """A command-line option (or the equivalent API argument) has a value that cannot be used;
+    the message names the option and an example of a valid value."""
