@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/relume demo -o out/demo
+	$(BIN)/relume demo -o out/demo --overwrite
 
 # pytest exits 5 when it collected no test; make fails on any non-zero exit, so does CI.
 test: $(STAMP)

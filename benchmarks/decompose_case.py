@@ -27,7 +27,7 @@ seg, maps = _prepared(tr, cfg, 2)
 print("prep", time.time()-t0, "trust", None if maps.flow_trust is None else float(maps.flow_trust.mean()))
 peak = float(np.percentile(te.images, 99.9))
 hl = ev.highlight_regions(te.images, tr); se = ev.shadow_edge_regions(tr, te.directions)
-sbar = measured_blurred_shadows(maps, cfg.shadow_blur_neighbours)
+sbar = measured_blurred_shadows(maps, cfg.synthesis.shadow_blur_neighbours)
 corners, weights = barycentric_weights(triangulate(maps.directions, False), te.directions)
 needed = sorted(set(int(k) for k in corners[weights > 1e-6].ravel()))
 n = tr.n
@@ -37,7 +37,7 @@ for k in needed:
         comp[k] = dict(Dr=seg.diffuse[k], Db=seg.diffuse[k], Hf=seg.highlight[k], Hb=seg.highlight[k]); continue
     tri, w = maps.triangle[k], maps.weights[k]
     keep = w > 1e-6; c = tri[keep]; ww = w[keep] / w[keep].sum()
-    sk = blurred_shadow(maps, k, cfg.shadow_blur_neighbours)
+    sk = blurred_shadow(maps, k, cfg.synthesis.shadow_blur_neighbours)
     reco = reconstruct(maps.directions[k], tri, w, sk, sbar, seg.diffuse, maps.directions[:n])
     comp[k] = dict(Dr=reco.image, Db=_interpolate(seg.diffuse, c, ww), Hf=np.asarray(maps.highlight[k]),
                    Hb=_interpolate(seg.highlight, c, ww))

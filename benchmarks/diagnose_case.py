@@ -7,13 +7,15 @@ import sys, numpy as np, relume, matplotlib
 matplotlib.use("Agg"); import matplotlib.pyplot as plt
 from relume.color import to_srgb8
 from relume.relight import fit
+from relume.config import DEFAULTS
 from relume.pipeline import predict_superres
 from relume.metrics import psnr_srgb8
 case = sys.argv[1]
 d = f'/work/shared/data/synthrti/{case}/'
 tr = relume.load(d + 'Dome'); te = relume.load(d + 'Test')
 lin = fit(tr, 'linear').render(te.directions)
-sr, info = predict_superres(tr, te.directions, priors=False, workers=2)
+sr, info = predict_superres(tr, te.directions, DEFAULTS.with_overrides({"priors.enabled": False}),
+                            workers=2)
 print(info)
 pl = [psnr_srgb8(p, g) for p, g in zip(lin, te.images)]
 ps = [psnr_srgb8(p, g) for p, g in zip(sr, te.images)]

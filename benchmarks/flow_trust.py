@@ -73,12 +73,14 @@ def run_set(name: str, margins: list[float], workers: int, evidence: float, sigm
             ) -> list[tuple[str, float, dict]]:
     from relume import evaluate
     from relume.config import Config
+    from relume.executor import executor_from_config
     from relume.relight import fit
     from relume.segmentation import segment_field
     from relume.upsampling import highlight_flow_trust, upsample_maps
 
     train, test, is_path = load_set(name)
-    seg = segment_field(train, Config(), workers=workers)
+    executor = executor_from_config(workers=workers)
+    seg = segment_field(train, Config(), executor=executor)
     peak = float(np.percentile(test.images, 99.9))
     highlights = evaluate.highlight_regions(test.images, train)
     edges = evaluate.shadow_edge_regions(train, test.directions)
@@ -89,12 +91,12 @@ def run_set(name: str, margins: list[float], workers: int, evidence: float, sigm
     variants += [(f"trust b={m:g}", highlight_flow_trust(train.directions, seg.diffuse,
                                                          seg.highlight, train.full_sphere,
                                                          margin=m, evidence=evidence,
-                                                         sigma=sigma, workers=workers))
+                                                         sigma=sigma, executor=executor))
                  for m in margins]
     for label, trust in variants:
         start = time.time()
         maps = upsample_maps(train.directions, seg.lit, seg.highlight, levels=2,
-                             full_sphere=train.full_sphere, workers=workers, flow_trust=trust,
+                             full_sphere=train.full_sphere, executor=executor, flow_trust=trust,
                              levelset_params=dict(max_iterations=1))
         predicted = predict_with_highlights(train, test, seg.diffuse, maps)
         mean_trust = 1.0 if trust is None else float(trust.mean())

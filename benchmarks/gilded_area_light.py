@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import relume
     from relume.color import to_srgb8
+    from relume.config import DEFAULTS
     from relume.pipeline import upsample
     from relume.relight import fit, render_disc
 
@@ -52,8 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     dense_path = out / "gilded-dense"
     if not dense_path.exists():
         start = time.perf_counter()
-        upsample(sparse, dense_path, levels=args.levels, priors=not args.no_priors,
-                 workers=args.workers, echo=print)
+        config = DEFAULTS.with_overrides({"levels": args.levels,
+                                          "priors.enabled": not args.no_priors})
+        upsample(sparse, dense_path, config, workers=args.workers, echo=print)
         print(f"upsample: {time.perf_counter() - start:.0f} s")
     dense = relume.load(dense_path)
     images = {}

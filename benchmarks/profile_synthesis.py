@@ -34,15 +34,15 @@ def main(argv: list[str] | None = None) -> int:
     field = render_field(default_scene(width=453, height=211), dome_directions(230))
     folder = Path(tempfile.mkdtemp(prefix="relume-profile-"))
     try:
-        upsample(field, folder / "dense", levels=2, priors=args.priors, workers=2, stop_after="maps")
+        config = Config().with_overrides({"levels": 2, "priors.enabled": args.priors})
+        upsample(field, folder / "dense", config, workers=2, stop_after="maps")
         work = WorkFolder.for_output(folder / "dense")
         seg, maps = _load_segmentation(work), _load_maps(work)
-        config = Config()
-        sbar = measured_blurred_shadows(maps, config.shadow_blur_neighbours)
+        sbar = measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours)
         targets = list(range(field.n, len(maps.directions), args.every))
 
         def one(k):
-            image, _ = synthesise(k, maps, seg.diffuse, sbar, priors=args.priors, config=config)
+            image, _ = synthesise(k, maps, seg.diffuse, sbar, config=config)
             write_image(folder / f"sr_{k:05d}.exr", image, encoding="linear")
 
         one(targets[0])                                   # compile the kernels outside the profile

@@ -38,6 +38,7 @@ def timed(label: str, rows: list, function, *args, **kwargs):
 
 
 def main(argv: list[str] | None = None) -> int:
+    from relume.executor import executor_from_config
     from relume.segmentation import (highlight_masks, reference_image, separate_highlights,
                                      shadow_maps, shadow_share_per_ring, format_ring_report)
     from relume.synthetic import default_scene, dome_directions, render_field
@@ -62,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     reference = timed("initial sort (P)", rows, reference_image, field.images)
     masks = timed("highlight masks", rows, highlight_masks, field.images, reference)
     diffuse, _ = timed(f"highlight separation, {args.workers} workers", rows, separate_highlights,
-                       field.images, masks, field.directions, workers=args.workers)
+                       field.images, masks, field.directions,
+                       executor=executor_from_config(workers=args.workers))
     lit = timed("shadow maps, all lights", rows, shadow_maps, diffuse, field.directions)
 
     with_holes = int(np.count_nonzero(masks.any(axis=(1, 2))))

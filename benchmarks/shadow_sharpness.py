@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     from relume.config import Config
     from relume.evaluate import PREDICTORS, highlight_regions, score_method, shadow_edge_regions
     from relume.metrics import linear_peak
+    from relume.executor import executor_from_config
     from relume.pipeline import _prepared, predict_superres
     from relume.synthesis import measured_blurred_shadows, sharp_shadow_trust
 
@@ -48,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # The maps are computed once per set without the check; each row then sets the trust map
     # on those maps (the bench's superres reuses the prepared maps of the same configuration).
-    config = Config(shadow_sharpness_check=False)
+    config = Config().with_overrides({"synthesis.sharp_shadow_check": False,
+                                      "priors.enabled": False})
     print(f"{'set':<26}{'Sbar_k':<18}{'trust':>7}{'PSNR':>8}{'PSNR-se':>9}{'temporal':>10}{'s':>6}")
     for name in [s for s in args.sets.split(",") if s]:
         train, test, is_path = load_set(name)
@@ -63,17 +65,19 @@ def main(argv: list[str] | None = None) -> int:
                   f"{temporal:>10}{seconds:>6.0f}", flush=True)
 
         row("linear", PREDICTORS["linear"](train, test.directions), "-")
-        seg, maps = _prepared(train, config, 2)
-        sbar = measured_blurred_shadows(maps, config.shadow_blur_neighbours)
+        executor = executor_from_config(workers=2)
+        seg, maps = _prepared(train, config, executor)
+        sbar = measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours)
         variants = [("blur (paper)", None), ("sharp", np.ones(maps.image_shape[:2], np.float32))]
         for margin in [float(b) for b in args.margins.split(",") if b]:
             start = time.perf_counter()
             trust = sharp_shadow_trust(train.directions, seg.lit, seg.diffuse, sbar,
-                                       full_sphere=train.full_sphere, margin=margin, workers=2)
+                                       full_sphere=train.full_sphere, margin=margin,
+                                       executor=executor)
             variants.append((f"trust b={margin:g}", trust, time.perf_counter() - start))
         for label, trust, *seconds in variants:
             maps.shadow_trust = trust
-            images, _ = predict_superres(train, test.directions, priors=False, config=config)
+            images, _ = predict_superres(train, test.directions, config=config)
             row(label, images, "-" if trust is None else f"{trust.mean():.2f}", *seconds)
     return 0
 

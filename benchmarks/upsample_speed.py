@@ -24,6 +24,7 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
+    from relume.config import DEFAULTS
     from relume.pipeline import upsample
     from relume.synthetic import default_scene, dome_directions, render_field
 
@@ -42,8 +43,8 @@ def main(argv: list[str] | None = None) -> int:
         folder = Path(tempfile.mkdtemp(prefix="relume-speed-"))
         try:
             start = time.perf_counter()
-            summary = upsample(field, folder / "dense", levels=args.levels, priors=priors,
-                               workers=args.workers)
+            config = DEFAULTS.with_overrides({"levels": args.levels, "priors.enabled": priors})
+            summary = upsample(field, folder / "dense", config, workers=args.workers)
             total = time.perf_counter() - start
         finally:
             shutil.rmtree(folder, ignore_errors=True)

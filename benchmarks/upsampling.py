@@ -46,6 +46,7 @@ def per_edge_timings(seg, directions, count: int = 60) -> tuple[float, float, fl
 
 
 def main(argv: list[str] | None = None) -> int:
+    from relume.executor import executor_from_config
     from relume.segmentation import segment_field
     from relume.synthetic import default_scene, dome_directions, render_field
     from relume.upsampling import upsample_maps
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
 
     start = time.perf_counter()
     maps = upsample_maps(field.directions, seg.lit, seg.highlight, levels=args.levels,
-                         workers=args.workers)
+                         executor=executor_from_config(workers=args.workers))
     upsample_seconds = time.perf_counter() - start
     synthesised = len(maps.directions) - field.n
     print(f"capture: {field.n} lights, {width}x{height}; segmentation {segment_seconds:.1f} s")

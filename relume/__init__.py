@@ -4,12 +4,13 @@ Load a capture, relight it with classic models or with the upsampled field, and 
 method against held-out light directions.
 """
 
-import os
+from relume.executor import use_workqueue_layer
 
 # The pipeline forks worker processes after numba's parallel kernels have run; GNU OpenMP, the
 # default threading layer where it is installed, aborts on that. numba's own workqueue layer is
-# fork-safe, and with 2 cores it loses nothing.
-os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+# fork-safe, and with a few cores it loses nothing. Set here, before any relume kernel runs,
+# whatever NUMBA_THREADING_LAYER says and whether or not numba was imported first.
+use_workqueue_layer()
 
 from relume.errors import CaptureError, ModelError  # noqa: E402
 from relume.field import ReflectanceField  # noqa: E402

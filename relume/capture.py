@@ -24,10 +24,11 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from relume.errors import CaptureError
+from relume.errors import CaptureError, OptionError
 from relume.field import ReflectanceField
 from relume.imageio import (LINEAR_EXTENSIONS, READABLE_EXTENSIONS, WRITE_FORMATS, parse_encoding,
                             read_image, write_image)
+from relume.outputs import check_output, output_error, writing
 
 NORM_TOLERANCE = 0.01          # warn when |d| is off 1 by more than this
 DUPLICATE_ANGLE_DEG = 0.01     # two lights closer than this are the same light
@@ -345,10 +346,18 @@ def load(path: str | Path, encoding: str | None = None, scale: float | None = No
         parse_encoding(encoding)
     if not path.exists():
         raise CaptureError("no such file or folder", path, fix="check the capture path")
-    if _is_zarr_store(path):
-        return load_zarr(path)
     options = dict(encoding=encoding, scale=scale, crop=parse_crop(crop), full_sphere=full_sphere,
                    folder_order=folder_order, progress=progress)
+    try:
+        return _load_existing(path, flip_y, options)
+    except OSError as exc:  # a folder or file the user cannot read
+        raise CaptureError(f"cannot read the capture ({exc.strerror or exc})", exc.filename or path,
+                           fix="check that its folder and files are readable") from exc
+
+
+def _load_existing(path: Path, flip_y: bool, options: dict) -> ReflectanceField:
+    if _is_zarr_store(path):
+        return load_zarr(path)
     if path.is_file():
         if path.suffix.lower() != ".lp":
             raise CaptureError("not a light file", path,
@@ -499,6 +508,16 @@ def _is_zarr_store(path: Path) -> bool:
 
 def load_zarr(path: Path, lazy: bool = False) -> ReflectanceField:
     """Load a zarr v3 store written by :func:`save_zarr`; ``lazy`` keeps the images on disk."""
+    try:
+        return _read_zarr(path, lazy)
+    except CaptureError:
+        raise
+    except Exception as exc:  # a damaged store: zarr and its codecs raise many kinds of errors
+        raise CaptureError(f"cannot read the zarr store ({exc.__class__.__name__}: {exc})", path,
+                           fix="write it again with 'relume convert'") from exc
+
+
+def _read_zarr(path: Path, lazy: bool) -> ReflectanceField:
     import zarr
 
     root = zarr.open_group(str(path), mode="r")
@@ -547,16 +566,17 @@ def save(field: ReflectanceField, path: str | Path, format: str = "exr", encodin
     or as a zarr store (``format="zarr"``). The folder appears complete or not at all.
 
     ``encoding`` applies to png16 and jpg (EXR and TIFF are linear float). Directions are written
-    with 17 significant digits so they survive the round trip exactly.
+    with 17 significant digits so they survive the round trip exactly. An existing empty folder
+    at ``path`` is replaced; anything else there needs ``overwrite``
+    (:func:`relume.outputs.check_output`).
     """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise CaptureError("output already exists", path, fix="choose a new path or pass --overwrite")
+    path = check_output(path, overwrite)
     if format == "zarr":
         save_zarr(field, path)
         return path
     if format not in WRITE_FORMATS:
-        raise CaptureError(f"unknown format {format!r}", fix="use exr, png16, tiff, jpg or zarr")
+        raise OptionError(f"--format {format!r} is not a capture format: use exr, png16, tiff, "
+                          "jpg or zarr (e.g. --format png16)")
     parse_encoding(encoding)
     suffix = WRITE_FORMATS[format]
     names = output_names(field.names, suffix)
@@ -591,36 +611,58 @@ def write_lp(path: Path, names: list[str], directions: np.ndarray) -> None:
 
 class atomic_directory:
     """Context manager: yields a temporary folder beside ``path``; on success it replaces
-    ``path`` (an existing one is swapped out, then removed), on failure it is deleted."""
+    ``path`` (an existing one is swapped out, then removed), on failure it is deleted. The
+    operating system's refusals to write are reported as an
+    :class:`~relume.errors.OutputError` naming ``path``."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
 
     def __enter__(self) -> Path:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
+        with writing(self.path):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
+            if isinstance(exc, OSError) and (error := output_error(exc, self.path)) is not None:
+                raise error from exc
             return
-        os.chmod(self.tmp, 0o755)
-        replace_directory(self.tmp, self.path)
+        try:
+            os.chmod(self.tmp, 0o755)
+            replace_directory(self.tmp, self.path)
+        finally:
+            shutil.rmtree(self.tmp, ignore_errors=True)
 
 
 def replace_directory(source: Path, destination: Path) -> None:
-    """Move the folder ``source`` to ``destination``; an existing ``destination`` is first moved
-    aside and removed only once the new one is in place."""
+    """Move the folder ``source`` to ``destination``; an existing ``destination`` (a folder,
+    empty or not, or a file) is first moved aside and removed only once the new one is in
+    place."""
     source, destination = Path(source), Path(destination)
-    if not destination.exists():
-        os.replace(source, destination)
-        return
-    backup = destination.with_name(f".{destination.name}.replaced")
-    shutil.rmtree(backup, ignore_errors=True)
-    os.replace(destination, backup)
-    os.replace(source, destination)
-    shutil.rmtree(backup, ignore_errors=True)
+    with writing(destination):
+        if not destination.exists():
+            os.replace(source, destination)
+            return
+        backup = destination.with_name(f".{destination.name}.replaced")
+        _remove(backup)
+        os.replace(destination, backup)
+        try:
+            os.replace(source, destination)
+        except OSError:
+            os.replace(backup, destination)
+            raise
+        _remove(backup)
+
+
+def _remove(path: Path) -> None:
+    """Delete a file or a folder tree, if it exists."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def convert(source: str | Path, destination: str | Path, format: str = "exr",

@@ -1,43 +1,104 @@
 """The ``relume`` command line: a thin layer over the Python API.
 
-Every command validates its input completely before writing anything; a bad capture prints one
-message naming the file, the line and the fix, and exits with status 2.
+Every command validates its input completely before writing anything. Exit statuses: 2 for
+what the user must fix (the capture, the configuration, an option, an output that cannot be
+written), with one message naming the file, line or option and the fix; 1 for anything else,
+which is a bug in relume, with the traceback; 130 when interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
+import traceback
 import warnings
 from pathlib import Path
 
 import click
 import numpy as np
 
-from relume.errors import CaptureError, ModelError
+from relume.errors import OptionError, UserError
+from relume.outputs import check_output
 
+EXIT_BUG = 1
 EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     click.echo(f"warning: {message}", err=True)
 
 
-def handle_errors(command):
-    """Turn the errors a user can fix into a clear message and a non-zero exit."""
+def handle_errors(command=None, *, interrupted: str = "interrupted: no file was left half-written"):
+    """Report how a command failed, by exit status (module docstring).
+
+    A :class:`~relume.errors.UserError` prints ``error: <message>`` and exits 2 (so do click's
+    own usage errors); Ctrl-C prints ``interrupted`` and exits 130; any other exception is a bug:
+    the traceback, a line saying so, exit 1. Use as ``@handle_errors`` or
+    ``@handle_errors(interrupted="...")``.
+    """
+    if command is None:
+        return functools.partial(handle_errors, interrupted=interrupted)
+
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
         warnings.showwarning = _show_warning
         try:
             return command(*args, **kwargs)
-        except (CaptureError, ModelError, ValueError) as exc:
+        except (click.ClickException, click.exceptions.Exit, click.Abort):
+            raise
+        except UserError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_BAD_INPUT)
-        except OSError as exc:  # a folder that cannot be written, a full disk
-            click.echo(f"error: {exc.filename or ''}: {exc.strerror or exc}", err=True)
-            sys.exit(EXIT_BAD_INPUT)
+        except KeyboardInterrupt:
+            click.echo(f"\n{interrupted}", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        except Exception:
+            click.echo(traceback.format_exc(), err=True, nl=False)
+            click.echo(bug_report_line(), err=True)
+            sys.exit(EXIT_BUG)
     return wrapper
+
+
+def bug_report_line() -> str:
+    """The last line printed for an unexpected exception."""
+    from relume import __version__
+
+    return (f"This is a bug in relume {__version__}, not a problem with your input: please report "
+            "it with the command you ran and this traceback.")
+
+
+def execution_options(command):
+    """``--workers``, ``--executor`` and ``--start-method``: they override the configuration's
+    ``execution`` section (:mod:`relume.executor`) and never change a result byte."""
+    options = [
+        click.option("--workers", type=click.IntRange(min=0), default=None,
+                     help="Workers (default: the configuration's execution.workers; 0 = all "
+                          "cores)."),
+        click.option("--executor", "backend", type=click.Choice(["serial", "thread", "process"]),
+                     default=None, help="Where tasks run (default: execution.backend, process)."),
+        click.option("--start-method", type=click.Choice(["auto", "spawn", "fork", "forkserver"]),
+                     default=None, help="How worker processes start (default: "
+                                        "execution.start_method, auto: fork on Linux, else "
+                                        "spawn)."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+def executor_for(config, workers, backend, start_method):
+    """The executor of ``config.execution`` with the command-line overrides applied."""
+    import dataclasses
+
+    from relume.executor import executor_from_config
+
+    overrides = {key: value for key, value in (("workers", workers), ("backend", backend),
+                                               ("start_method", start_method))
+                 if value is not None}
+    return executor_from_config(dataclasses.replace(config.execution, **overrides))
 
 
 def load_options(command):
@@ -67,13 +128,13 @@ def _load(path, encoding, scale, crop, full_sphere, folder_order, flip_y, progre
 
 
 def parse_vector(text: str, what: str = "--light") -> np.ndarray:
-    """``"X,Y,Z"`` to a unit vector (ValueError with the fix otherwise)."""
+    """``"X,Y,Z"`` to a unit vector (OptionError with the fix otherwise)."""
     try:
         vector = np.array([float(v) for v in text.split(",")], dtype=np.float64)
     except ValueError:
         vector = np.zeros(0)
     if vector.shape != (3,) or not np.all(np.isfinite(vector)) or np.linalg.norm(vector) == 0:
-        raise ValueError(f"{what} {text!r} is not a direction X,Y,Z (e.g. {what} 0.3,0.2,0.93)")
+        raise OptionError(f"{what} {text!r} is not a direction X,Y,Z (e.g. {what} 0.3,0.2,0.93)")
     return vector / np.linalg.norm(vector)
 
 
@@ -88,17 +149,24 @@ def main():
 @click.argument("capture", type=click.Path())
 @load_options
 @click.option("--plot", type=click.Path(), default=None, help="Write a polar plot of the directions (PNG).")
+@click.option("--overwrite", is_flag=True, help="Replace the --plot file if it exists.")
 @handle_errors
-def info(capture, plot, **load_kw):
+def info(capture, plot, overwrite, **load_kw):
     """Print what a capture holds: count, size, encoding, and a plot of its light directions."""
+    from relume.imageio import atomic_path
+    from relume.outputs import writing
     from relume.sphere import plot_directions
 
+    if plot:
+        check_output(plot, overwrite, "file")
     field = _load(capture, **load_kw)
     click.echo(describe_field(field))
     click.echo(ascii_direction_plot(field.directions))
     if plot:
-        Path(plot).parent.mkdir(parents=True, exist_ok=True)
-        plot_directions(field.directions, path=plot, title=Path(capture).name)
+        with writing(plot):
+            Path(plot).parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(plot) as tmp:
+            plot_directions(field.directions, path=tmp, title=Path(capture).name)
         click.echo(f"direction plot written to {plot}")
 
 
@@ -158,15 +226,14 @@ def _grid_cell(x: float, y: float, radius: int) -> tuple[int, int]:
               default="exr", show_default=True, help="Output format.")
 @click.option("--out-encoding", default="srgb", show_default=True,
               help="Encoding of png16/jpg output.")
-@click.option("--overwrite", is_flag=True, help="Replace DESTINATION if it exists.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace DESTINATION if it exists (an empty folder needs no --overwrite).")
 @handle_errors
 def convert(source, destination, fmt, out_encoding, overwrite, **load_kw):
     """Convert a capture between RTI folders (EXR, 16-bit PNG, TIFF, JPEG) and zarr stores."""
     from relume.capture import save
 
-    if Path(destination).exists() and not overwrite:
-        raise CaptureError("output already exists", destination,
-                           fix="choose a new path or pass --overwrite")
+    check_output(destination, overwrite)
     field = _load(source, **load_kw)
     save(field, destination, format=fmt, encoding=out_encoding, overwrite=overwrite, progress=True)
     click.echo(f"wrote {field.n} images to {destination} ({fmt})")
@@ -186,19 +253,27 @@ def convert(source, destination, fmt, out_encoding, overwrite, **load_kw):
               help="Relighting model: nearest, linear, ptm, hsh2, hsh3, rbf.")
 @click.option("--exposure", type=float, default=0.0, metavar="EV", help="Exposure in stops.")
 @click.option("-o", "--output", required=True, type=click.Path(), help="OUT.png, OUT.exr or OUT.jpg")
+@click.option("--overwrite", is_flag=True, help="Replace OUTPUT and its OUT.json if they exist.")
 @handle_errors
-def relight(capture, light, area_radius, envmap, rotate, method, exposure, output, **load_kw):
+def relight(capture, light, area_radius, envmap, rotate, method, exposure, output, overwrite,
+            **load_kw):
     """Render CAPTURE under a point light, a disc area light or an environment map."""
     from relume import relight as relighting
     from relume.imageio import read_envmap, write_image
 
     suffix = Path(output).suffix.lower()
     if suffix not in (".png", ".exr", ".jpg", ".jpeg", ".tif", ".tiff"):
-        raise ValueError(f"output {output!r} must end in .png, .exr, .jpg or .tif")
+        raise OptionError(f"-o {output!r} must end in .png, .exr, .jpg or .tif (e.g. -o relit.png)")
     if area_radius is not None and envmap is not None:
-        raise ValueError("choose either --area-radius or --envmap, not both")
+        raise OptionError("choose either --area-radius or --envmap, not both (e.g. --light "
+                          "0,0,1 --area-radius 10)")
     if area_radius is not None and not 0 < area_radius <= 90:
-        raise ValueError(f"--area-radius {area_radius} must be in (0, 90] degrees")
+        raise OptionError(f"--area-radius {area_radius} must be in (0, 90] degrees (e.g. "
+                          "--area-radius 10)")
+    check_number("--exposure", exposure, "--exposure 1.5", -64, 64)
+    check_number("--rotate", rotate, "--rotate 90")
+    check_output(output, overwrite, "file")
+    check_output(Path(output).with_suffix(".json"), overwrite, "file")
     direction = parse_vector(light)
     environment = read_envmap(envmap) if envmap else None
     field = _load(capture, **load_kw)
@@ -216,6 +291,14 @@ def relight(capture, light, area_radius, envmap, rotate, method, exposure, outpu
                             "envmap": envmap, "rotate_deg": rotate, "exposure_ev": exposure,
                             "load": {k: v for k, v in load_kw.items()}})
     click.echo(f"wrote {output}")
+
+
+def check_number(option: str, value: float, example: str, low: float = -math.inf,
+                 high: float = math.inf) -> None:
+    """A float option must be finite and in [low, high] (NaN, like 1e999, is refused)."""
+    if not (math.isfinite(value) and low <= value <= high):
+        bounds = f" in [{low:g}, {high:g}]" if math.isfinite(low) else ""
+        raise OptionError(f"{option} {value} must be a finite number{bounds} (e.g. {example})")
 
 
 def _write_sidecar(output: str | Path, settings: dict) -> None:
@@ -240,15 +323,22 @@ def _write_sidecar(output: str | Path, settings: dict) -> None:
 @click.option("--path", "is_path", is_flag=True,
               help="The test directions are a light path in order: report temporal error.")
 @click.option("--json", "json_path", type=click.Path(), default=None, help="Write the results as JSON.")
-@click.option("--figures", type=click.Path(), default=None, help="Write an error-map figure here.")
+@click.option("--figures", type=click.Path(), default=None,
+              help="Write an error-map figure (error_maps.png) into this folder.")
+@click.option("--overwrite", is_flag=True, help="Replace the --json file and the figure if they exist.")
 @handle_errors
-def evaluate(capture, test_capture, holdout, methods, is_path, json_path, figures, **load_kw):
+def evaluate(capture, test_capture, holdout, methods, is_path, json_path, figures, overwrite,
+             **load_kw):
     """Fit methods on CAPTURE and measure them on held-out light directions."""
     from relume import evaluate as bench
 
     names = bench.parse_methods(methods)
     if (test_capture is None) == (holdout is None):
-        raise ValueError("give exactly one of --test TESTCAPTURE or --holdout K")
+        raise OptionError("give exactly one of --test TESTCAPTURE or --holdout K (e.g. --holdout 4)")
+    if json_path:
+        check_output(json_path, overwrite, "file")
+    if figures:
+        check_output(Path(figures) / bench.ERROR_FIGURE, overwrite, "file")
     field = _load(capture, **load_kw)
     if holdout is not None:
         train, test = field.holdout(holdout)
@@ -267,38 +357,41 @@ def evaluate(capture, test_capture, holdout, methods, is_path, json_path, figure
 @load_options
 @click.option("-o", "--output", required=True, type=click.Path(), help="Output folder.")
 @click.option("--config", "config_file", type=click.Path(), default=None,
-              help="Configuration JSON (f_highlight, f_lit, ...); defaults are the paper's.")
-@click.option("--workers", type=int, default=None, help="Processes for hole filling (default: all cores).")
-@click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
+              help="Configuration JSON (sections as in relume.config, e.g. "
+                   '{"segmentation": {"f_highlight": 4}}); missing keys keep the paper\'s '
+                   "defaults.")
+@execution_options
+@click.option("--overwrite", is_flag=True,
+              help="Replace OUTPUT if it exists (an empty folder needs no --overwrite).")
 @click.option("--strip", default=None, metavar="I,J",
               help="Also write OUTPUT/strip.png: synthesised S and H maps along the edge between "
                    "lights I and J (1-based, as in the light file).")
-@click.option("--strip-levels", type=int, default=3, show_default=True,
+@click.option("--strip-levels", type=click.IntRange(0, 6), default=3, show_default=True,
               help="Recursive midpoint levels along the strip (2**L + 1 maps).")
 @handle_errors
-def segment(capture, output, config_file, workers, overwrite, strip, strip_levels, **load_kw):
+def segment(capture, output, config_file, workers, backend, start_method, overwrite, strip,
+            strip_levels, **load_kw):
     """Segment CAPTURE into highlights and shadows (paper section 4) and write the maps."""
-    import os
     import time
 
     from relume.config import Config
     from relume.maps import describe, write_segmentation
     from relume.segmentation import segment_field
 
-    if Path(output).exists() and not overwrite:
-        raise CaptureError("output already exists", output, fix="choose a new folder or pass --overwrite")
+    check_output(output, overwrite)
     config = Config.from_file(config_file) if config_file else Config()
     field = _load(capture, **load_kw)
+    ends = parse_strip(strip, field.n) if strip else None
     start = time.perf_counter()
-    seg = segment_field(field, config, workers=workers or os.cpu_count() or 1, progress=True)
+    with executor_for(config, workers, backend, start_method) as executor:
+        seg = segment_field(field, config, progress=True, executor=executor)
     click.echo(f"segmented {field.n} images in {time.perf_counter() - start:.1f} s", err=True)
     click.echo(describe(seg, field))
-    ends = parse_strip(strip, field.n) if strip else None
     write_segmentation(field, seg, output, config=config, overwrite=overwrite)
     click.echo(f"wrote {output}/ (reference.exr, highlight_mask/, shadow/, diffuse/, highlight/, "
                f"maps.zarr, montage.png)")
     if ends is not None:
-        write_edge_strip(field, seg, ends, strip_levels, Path(output) / "strip.png")
+        write_edge_strip(field, seg, ends, strip_levels, Path(output) / "strip.png", config)
 
 
 def parse_strip(text: str, n: int) -> tuple[int, int]:
@@ -306,21 +399,27 @@ def parse_strip(text: str, n: int) -> tuple[int, int]:
     try:
         i, j = (int(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"--strip {text!r} must be two light numbers I,J (e.g. --strip 3,7)") from None
+        raise OptionError(f"--strip {text!r} must be two light numbers I,J (e.g. --strip 3,7)") from None
     if not (1 <= i <= n and 1 <= j <= n) or i == j:
-        raise ValueError(f"--strip {text!r}: light numbers must differ and lie in 1..{n}")
+        raise OptionError(f"--strip {text!r}: light numbers must differ and lie in 1..{n} "
+                          f"(e.g. --strip 1,{n})")
     return i - 1, j - 1
 
 
-def write_edge_strip(field, seg, ends: tuple[int, int], levels: int, path: Path) -> None:
-    """Synthesise and draw the maps along one edge (paper section 5)."""
+def write_edge_strip(field, seg, ends: tuple[int, int], levels: int, path: Path,
+                     config=None) -> None:
+    """Synthesise and draw the maps along one edge (paper section 5) with the flow and level-set
+    settings of ``config`` (default the paper's)."""
+    from relume.config import DEFAULTS
     from relume.maps import write_strip
     from relume.sphere import angle_between
     from relume.upsampling import edge_strip
 
+    config = config or DEFAULTS
     a, b = ends
     t, lit, high, warnings_ = edge_strip(seg.lit[a], seg.lit[b], seg.highlight[a], seg.highlight[b],
-                                         levels=levels)
+                                         levels=levels, flow_params=config.flow,
+                                         levelset_params=config.level_sets.options())
     angle = float(np.degrees(angle_between(field.directions[a], field.directions[b])))
     write_strip(path, t, lit, high, title=f"{field.names[a]} -> {field.names[b]} ({angle:.1f} deg apart)")
     for text in warnings_:
@@ -333,49 +432,81 @@ def write_edge_strip(field, seg, ends: tuple[int, int], levels: int, path: Path)
 @load_options
 @click.option("-o", "--output", required=True, type=click.Path(),
               help="The dense capture to write (a folder, or a .zarr store with --format zarr).")
-@click.option("--levels", type=int, default=None, help="Subdivision rounds (default: config, 2).")
-@click.option("--no-priors", is_flag=True, help="Skip the image-based priors (section 6.2).")
-@click.option("--format", "fmt", type=click.Choice(["exr", "png16", "zarr"]), default="exr",
-              show_default=True)
+@click.option("--levels", type=int, default=None,
+              help="Subdivision rounds (overrides the configuration's levels; default 2).")
+@click.option("--no-priors", is_flag=True,
+              help="Skip the image-based priors (section 6.2; sets priors.enabled to false).")
+@click.option("--format", "fmt", type=click.Choice(["exr", "png16", "zarr"]), default=None,
+              help="Output format (overrides the configuration's output.format; default exr).")
 @click.option("--config", "config_file", type=click.Path(), default=None,
-              help="Configuration JSON; defaults are the paper's.")
+              help="Configuration JSON (sections as in relume.config; missing keys keep the "
+                   "paper's defaults).")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of the same inputs.")
-@click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
-@click.option("--workers", type=int, default=None, help="Processes (default: all cores).")
-@handle_errors
+@click.option("--overwrite", is_flag=True,
+              help="Replace OUTPUT if it exists (an empty folder needs no --overwrite).")
+@execution_options
+@handle_errors(interrupted="interrupted: rerun the same command with --resume to continue "
+                           "from the finished stages")
 def upsample(capture, output, levels, no_priors, fmt, config_file, resume, overwrite, workers,
-             **load_kw):
+             backend, start_method, **load_kw):
     """Upsample CAPTURE to a dense reflectance field (paper sections 4-6)."""
-    import os
-
     from relume.config import Config
     from relume.pipeline import upsample as run
 
-    if Path(output).exists() and not overwrite:
-        raise CaptureError("output already exists", output, fix="choose a new path or pass --overwrite")
+    check_output(output, overwrite)
     if levels is not None and not 0 <= levels <= 4:
-        raise ValueError(f"--levels {levels} must be between 0 and 4")
+        raise OptionError(f"--levels {levels} must be between 0 and 4 (e.g. --levels 2)")
     config = Config.from_file(config_file) if config_file else Config()
+    config = config.with_overrides(upsample_overrides(levels, no_priors, fmt))
     field = _load(capture, **load_kw)
-    run(field, output, config, levels=levels, priors=not no_priors, fmt=fmt, resume=resume,
-        overwrite=overwrite, workers=workers or os.cpu_count() or 1, progress=True,
-        echo=lambda line: click.echo(line, err=True))
+    with executor_for(config, workers, backend, start_method) as executor:
+        run(field, output, config, resume=resume, overwrite=overwrite, progress=True,
+            echo=lambda line: click.echo(line, err=True), executor=executor)
     click.echo(f"wrote {output}")
+
+
+def upsample_overrides(levels: int | None, no_priors: bool, fmt: str | None) -> dict:
+    """The configuration keys that ``relume upsample``'s options set (only those given)."""
+    overrides = {}
+    if levels is not None:
+        overrides["levels"] = levels
+    if no_priors:
+        overrides["priors.enabled"] = False
+    if fmt is not None:
+        overrides["output.format"] = fmt
+    return overrides
 
 
 @main.command()
 @click.option("-o", "--output", default="out/demo", show_default=True, type=click.Path())
-@click.option("--lights", default=120, show_default=True, help="Sparse training lights.")
-@click.option("--test-lights", default=30, show_default=True, help="Held-out lights.")
+@click.option("--lights", type=click.IntRange(min=16), default=120, show_default=True,
+              help="Sparse training lights.")
+@click.option("--test-lights", type=click.IntRange(min=1), default=30, show_default=True,
+              help="Held-out lights.")
 @click.option("--size", default="256x192", show_default=True, help="Image size WxH.")
+@click.option("--overwrite", is_flag=True,
+              help="Write into OUTPUT even if it holds files (an empty folder needs no --overwrite).")
 @handle_errors
-def demo(output, lights, test_lights, size):
+def demo(output, lights, test_lights, size, overwrite):
     """Render the built-in synthetic scene, run the bench, write a figure and the table."""
     from relume.demo import run_demo
 
-    width, height = (int(v) for v in size.lower().split("x"))
+    width, height = parse_size(size)
+    check_output(output, overwrite)
     run_demo(Path(output), lights=lights, test_lights=test_lights, width=width, height=height,
              echo=click.echo)
+
+
+def parse_size(text: str, smallest: int = 8) -> tuple[int, int]:
+    """``"WxH"`` to (width, height) in pixels, each at least ``smallest``."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        width = height = 0
+    if min(width, height) < smallest:
+        raise OptionError(f"--size {text!r} must be WxH with W and H at least {smallest} pixels "
+                          "(e.g. --size 256x192)")
+    return width, height
 
 
 if __name__ == "__main__":

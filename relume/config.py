@@ -1,86 +1,728 @@
-"""The configuration: every parameter of the method in one dataclass that serialises to JSON.
+"""The configuration: every tunable of the method, once, in sections that serialise to JSON.
 
-Defaults are the paper's values, or METHOD.md's pick where the paper gives a range. A copy is
-written next to every output so that a result can always be traced to the settings that made it.
+Defaults are the paper's values, or METHOD.md's pick where the paper gives a range, or the
+value our own additions were measured with (the docstrings say which). A copy is written next
+to every output so that a result can always be traced to the settings that made it.
+
+Sections (one frozen dataclass each, checked on construction):
+
+============  =========================================================================
+key           what it configures
+============  =========================================================================
+segmentation  the reference image ``P`` and the highlight masks (paper 4, 4.1)
+hole_filling  the exemplar-based hole filling that gives ``D`` (paper 4.1, Wexler et al.)
+shadows       the shadow maps by region growing (paper 4.2)
+flow          the optical flow of the highlight layers and its trust map (paper 5.1)
+level_sets    the level-set blending of the shadow maps (paper 5.2)
+synthesis     the reconstruction from shadow maps and its sharp-shadow trust (paper 6.1)
+priors        the regularisation with image-based priors (paper 6.2)
+output        what is written (format)
+execution     how the work is spread over cores; never changes a result byte
+============  =========================================================================
+
+plus ``levels`` (subdivision rounds, paper 5) and ``seed`` (every random choice).
+
+The functions of the method keep documented keyword parameters whose defaults are those of
+:data:`DEFAULTS`; the pipeline passes the configured values explicitly. Every check failure is
+a :class:`relume.errors.ConfigError` naming the dotted key, the value and what is allowed.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+import math
+import numbers
+import types
+import typing
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Any, ClassVar, Mapping
+
+from relume.errors import ConfigError
 
 
-@dataclass
-class Config:
-    """Parameters of the superresolution pipeline (paper sections 4-6; METHOD.md).
+# ---------------------------------------------------------------------------------------------
+# Declaring and checking a setting
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Allowed:
+    """What a setting allows beyond its type: a numeric range, a set of choices, and for a
+    pair whether it must be ordered (low <= high)."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    ordered: bool = False
+
+    def admits(self, value) -> bool:
+        if self.choices:
+            return value in self.choices
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        if self.high is not None and (value >= self.high if self.high_open else value > self.high):
+            return False
+        return True
+
+    def __str__(self) -> str:
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.low is not None and self.high is not None:
+            return (("in (" if self.low_open else "in [") + f"{self.low:g}, {self.high:g}"
+                    + (")" if self.high_open else "]"))
+        if self.low is not None:
+            return (">" if self.low_open else ">=") + f" {self.low:g}"
+        if self.high is not None:
+            return ("<" if self.high_open else "<=") + f" {self.high:g}"
+        return "any value"
+
+
+def setting(default, low=None, high=None, *, low_open: bool = False, high_open: bool = False,
+            choices: tuple[str, ...] = (), ordered: bool = False):
+    """A dataclass field with its allowed values (see :class:`_Allowed`)."""
+    return field(default=default, metadata={"allowed": _Allowed(low, high, low_open, high_open,
+                                                                tuple(choices), ordered)})
+
+
+def _type_name(hint) -> str:
+    names = {bool: "true or false (a JSON boolean)", int: "an integer", float: "a finite number",
+             str: "a string"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def _checked(key: str, value, hint, setting_field):
+    """``value`` converted to the field's type (int -> float, list -> tuple), or ConfigError."""
+    allowed = setting_field.metadata.get("allowed")
+
+    def refuse(requirement: str):
+        default = setting_field.default
+        shown = "" if isinstance(default, type(MISSING)) else f" (default {json.dumps(default)})"
+        raise ConfigError(f"{key} = {value!r} is not allowed: must be {requirement}{shown}")
+
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args:
+        if value is None:
+            return None
+        (hint,) = [a for a in args if a is not type(None)]
+        args = typing.get_args(hint)
+    if typing.get_origin(hint) is tuple:
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            refuse(f"a list of {len(args)} numbers")
+        items = tuple(_checked(f"{key}[{i}]", v, a, setting_field)
+                      for i, (v, a) in enumerate(zip(value, args)))
+        if allowed is not None and allowed.ordered and list(items) != sorted(items):
+            refuse("in increasing order")
+        return items
+    if isinstance(hint, type) and issubclass(hint, Section):
+        if not isinstance(value, hint):
+            refuse(f"a {hint.__name__}")
+        return value
+    if hint is bool:
+        if type(value) is not bool:
+            refuse(_type_name(bool) + ", not a string or a number")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            refuse(_type_name(int) + (f" {allowed}" if allowed else ""))
+        value = int(value)
+    elif hint is float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+                or not math.isfinite(value):
+            refuse(_type_name(float) + (f" {allowed}" if allowed else ""))
+        value = float(value)
+    elif hint is str:
+        if not isinstance(value, str):
+            refuse(_type_name(str) + (f", {allowed}" if allowed else ""))
+    if allowed is not None and not allowed.admits(value):
+        refuse(str(allowed))
+    return value
+
+
+class Section:
+    """Base of the configuration sections: every field is checked (and normalised) when the
+    section is made, so an invalid configuration cannot exist."""
+
+    #: The section's key in :class:`Config` ("" for the top level).
+    key: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in fields(self):
+            dotted = f"{self.key}.{f.name}" if self.key else f.name
+            object.__setattr__(self, f.name, _checked(dotted, getattr(self, f.name),
+                                                      hints[f.name], f))
+
+    def options(self, *names: str) -> dict:
+        """The named fields as keyword arguments (all fields when none are named)."""
+        return {name: getattr(self, name) for name in names or [f.name for f in fields(self)]}
+
+
+# ---------------------------------------------------------------------------------------------
+# The sections
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SegmentationConfig(Section):
+    """The reference image and the highlight masks (paper sections 4 and 4.1; METHOD.md
+    "Segmentation"; :func:`relume.segmentation.reference_image` and
+    :func:`relume.segmentation.highlight_masks`).
 
     Attributes
     ----------
-    reference_quantile : rank quantile of the reference image ``P`` (paper: P_230 of 256).
-    f_highlight : highlight threshold factor over ``P`` (paper: 2 or 4; METHOD.md picks 3).
-    highlight_dilation : box size of the highlight-mask dilation (paper: 3x3 or 5x5).
-    max_highlight_area : largest connected highlight as a share of the image; broader lobes
-        stay in ``D`` (our addition, see :func:`relume.segmentation.highlight_masks`).
-    f_lit : region-growing factor for lights ~10 deg apart (paper: 0.66-0.9; METHOD.md: 0.75).
-    f_lit_spacing_deg : the light spacing ``f_lit`` was tuned for; the test uses
-        ``f_lit ** (angle / f_lit_spacing_deg)``.
-    shadow_cosine_prior : scale the region-growing test by the matte falloff towards the horizon
-        (our addition to METHOD.md; see :func:`relume.segmentation.light_graph`).
-    shadow_level_quantile, shadow_level_factor : lit seeds where a light reaches
-        ``shadow_level_factor`` of the pixel's typical lit level (its ``shadow_level_quantile``
-        rank quantile; our addition, see :func:`relume.segmentation.level_seeds`; factor 0
-        turns it off).
-    shadow_blur_neighbours : directions averaged into the blurred shadow maps (paper: 10).
-    shadow_sharpness_check : measure on the capture where its shadow maps are precise enough
-        to mix the hypotheses with the target's own shadow map instead of the blurred one
-        (our addition, see :func:`relume.synthesis.sharp_shadow_trust`); False: the blur
-        everywhere (paper).
-    highlight_flow_check : measure on the capture where the optical flow interpolates the
-        highlights better than a cross-fade and mix the two accordingly (our addition, see
-        :func:`relume.upsampling.highlight_flow_trust`); False: the flow everywhere (paper).
-    levels : subdivision rounds of the light mesh (paper: 2, 230 -> ~3500).
-    prior_window_radius : radius L of the image-prior windows (7x7 windows: 3).
-    prior_iterations : regularisation iterations (paper: 3).
-    seed : seed of every random choice (patch search), for byte-identical reruns.
+    reference_quantile : rank quantile (0-1) of the reference image ``P``; the paper's
+        P_230 of 256 images is 0.9. Also the quantile of the shadow seeds' ``P_D`` (paper 4.2
+        uses the same rank; :func:`relume.segmentation.shadow_seeds`).
+    f_highlight : highlight threshold factor over ``P`` (ratio): a pixel is a highlight where
+        ``lum(R) > f_highlight * max(P, highlight_p_floor)``. Paper: 2 or 4; METHOD.md picks 3.
+    highlight_p_floor : absolute floor under ``P`` in that test (linear radiance). Our
+        addition: 0.01 makes a highlight reach at least 0.03 linear (~49/255 sRGB), far above
+        the JPEG noise of dark backgrounds and masked pixels, where ``P`` ~ 0 and the relative
+        test alone flags every speck of noise.
+    saturation : linear value (0-1) at or above which a channel counts as sensor-saturated;
+        pixels with all channels saturated are highlights (8-bit 255 -> 1.0, so 0.999). null
+        turns the test off (HDR inputs, whose values above 1 are radiance, not clipping).
+    highlight_dilation : box size (px) of the dilation of the highlight masks, to take in the
+        haze around highlights (paper: 3x3 or 5x5; 5). 0 or 1: no dilation.
+    max_highlight_area : largest connected highlight, as a share (0-1) of the image; larger
+        lobes stay in ``D`` (our addition: hole filling cannot invent the surface under a lobe
+        covering half the image; measured -3 dB on SynthRTI Single/Object1/material6). null
+        keeps every component.
     """
 
-    reference_quantile: float = 0.9
-    f_highlight: float = 3.0
-    highlight_dilation: int = 5
-    max_highlight_area: float = 0.05
-    f_lit: float = 0.75
-    f_lit_spacing_deg: float = 10.0
-    shadow_cosine_prior: bool = True
-    shadow_level_quantile: float = 0.75
-    shadow_level_factor: float = 0.75
-    shadow_blur_neighbours: int = 10
-    shadow_sharpness_check: bool = True
-    highlight_flow_check: bool = True
-    levels: int = 2
-    prior_window_radius: int = 3
-    prior_iterations: int = 3
-    seed: int = 0
+    key: ClassVar[str] = "segmentation"
+
+    reference_quantile: float = setting(0.9, 0.0, 1.0)
+    f_highlight: float = setting(3.0, 0.0, low_open=True)
+    highlight_p_floor: float = setting(0.01, 0.0)
+    saturation: float | None = setting(0.999, 0.0, low_open=True)
+    highlight_dilation: int = setting(5, 0)
+    max_highlight_area: float | None = setting(0.05, 0.0, 1.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class HoleFillingConfig(Section):
+    """Exemplar-based hole filling of the highlight pixels, giving ``D`` (paper 4.1 after
+    Wexler, Shechtman and Irani; :func:`relume.inpaint.fill_holes`,
+    :func:`relume.segmentation.exemplar_neighbours`).
+
+    Attributes
+    ----------
+    exemplar_images : images of neighbouring lights lending exemplars to each image's fill
+        (count; paper 4.1 "the images for neighbouring light configurations"). 6: the
+        first ring of a dense dome.
+    exemplar_candidates : nearest directions among which those exemplars are chosen, by how
+        little of the hole their own highlights cover (count; our addition: on gold leaf the
+        nearest lights put their highlight on the same region). 12: two rings.
+    radius : window radius r (px), windows (2r + 1)^2; 3 gives Wexler's 7x7.
+    iterations_per_level : search + vote iterations per pyramid level (count; Wexler: a few;
+        5 converged on our tests).
+    search_iterations : PatchMatch passes per iteration (count; 3, each warm-started).
+    sigma_percentile : the vote weights are ``exp(-d / (2 sigma^2))`` with sigma^2 this
+        percentile (0-100) of the match distances (Wexler et al.: 75).
+    locality : strength of the close-by term relative to the image's variance (ratio; paper
+        4.1 favours close-by regions; 1: a window sqrt(H W) px away pays one variance).
+    source_margin : crop margin around each hole group (windows); sources are limited to that
+        crop (the paper's preference for close-by regions in its strongest form). null: the
+        whole image.
+    pyramid_levels : levels of the coarse-to-fine pyramid (count, 1 = full resolution only);
+        null: halve until the hole is about one window across.
+    telea_radius : neighbourhood radius (px) of the Telea fill that starts the coarsest level
+        (OpenCV's usual 3; it only needs a rough start).
+    """
+
+    key: ClassVar[str] = "hole_filling"
+
+    exemplar_images: int = setting(6, 0)
+    exemplar_candidates: int = setting(12, 1)
+    radius: int = setting(3, 1)
+    iterations_per_level: int = setting(5, 1)
+    search_iterations: int = setting(3, 1)
+    sigma_percentile: float = setting(75.0, 0.0, 100.0, low_open=True)
+    locality: float = setting(1.0, 0.0)
+    source_margin: int | None = setting(4, 1)
+    pyramid_levels: int | None = setting(None, 1)
+    telea_radius: float = setting(3.0, 0.0, low_open=True)
+
+    def fill_options(self) -> dict:
+        """The keyword arguments of :func:`relume.inpaint.fill_holes` but the seed."""
+        return {"levels": self.pyramid_levels,
+                **self.options("radius", "iterations_per_level", "search_iterations",
+                               "sigma_percentile", "locality", "source_margin", "telea_radius")}
+
+
+@dataclass(frozen=True)
+class ShadowsConfig(Section):
+    """Binary shadow maps by region growing over the graph of light directions (paper 4.2;
+    METHOD.md "Segmentation"; :func:`relume.segmentation.shadow_maps`).
+
+    Attributes
+    ----------
+    f_lit : growth factor (ratio) for lights ``f_lit_spacing_deg`` apart: a shadowed light
+        becomes lit when ``L_i > f_lit ** (angle / spacing) * L_j`` for a lit neighbour ``j``
+        (paper: 0.66-0.9 for lights ~10 deg apart; METHOD.md: 0.75).
+    f_lit_spacing_deg : the light spacing (degrees) ``f_lit`` was tuned for (paper: ~10); the
+        exponent keeps the test's meaning on sparser domes.
+    cosine_prior : scale the growth factor towards the horizon by the matte falloff
+        ``z_i / z_j`` (our addition, :func:`relume.segmentation.light_graph`; without it the
+        lowest ring of a matte plane is all shadow). Domes only.
+    level_quantile : rank quantile (0-1) of a pixel's typical lit level (our addition,
+        :func:`relume.segmentation.level_seeds`; 0.75 lies below the few lights a broad lobe
+        covers).
+    level_factor : share (ratio) of that level above which a light is a lit seed (0 turns the
+        level seeds off: METHOD.md's rule). 0.75: 0.25-0.5 cost 0.5-2 dB on the analytic
+        scene, 0.75-1 nothing.
+    presmooth_sigma : Gaussian pre-smoothing (px) of ``L = lum(D)`` against camera noise
+        (paper 4.2 "a prefiltered version"; 1 px). 0: none.
+    """
+
+    key: ClassVar[str] = "shadows"
+
+    f_lit: float = setting(0.75, 0.0, 1.0, low_open=True)
+    f_lit_spacing_deg: float = setting(10.0, 0.0, 180.0, low_open=True)
+    cosine_prior: bool = setting(True)
+    level_quantile: float = setting(0.75, 0.0, 1.0)
+    level_factor: float = setting(0.75, 0.0)
+    presmooth_sigma: float = setting(1.0, 0.0)
+
+
+@dataclass(frozen=True)
+class FlowConfig(Section):
+    """Optical flow of the highlight layers and where to trust it (paper 5.1;
+    :mod:`relume.flow`, :func:`relume.upsampling.highlight_flow_trust`). Also importable as
+    ``relume.flow.FlowParameters``.
+
+    The flow is OpenCV's DIS (MEDIUM preset) followed by the variational refinement of the
+    Brox et al. energy (see :mod:`relume.flow` for why).
+
+    Attributes
+    ----------
+    patch_size : DIS patch size (px; 8, the MEDIUM preset).
+    patch_stride : DIS patch stride (px; 3, MEDIUM; smaller is denser).
+    finest_scale : finest pyramid level DIS works on (0 = full resolution; MEDIUM uses 1, but
+        near-mirror highlights are 3-4 px across and vanish at half resolution).
+    gradient_descent_iterations : DIS inverse-search iterations per patch (count; 25, MEDIUM).
+    dis_refinement_iterations : variational refinement iterations DIS runs per pyramid level
+        (count; 5, MEDIUM).
+    alpha : weight of the smoothness term of the Brox energy (20, OpenCV's default).
+    delta : weight of the grey-value constancy term (5, OpenCV's default).
+    gamma : weight of the gradient constancy term (10, OpenCV's default).
+    epsilon : shift of the robust penaliser ``sqrt(s^2 + eps^2)`` (grey levels; 0.01).
+    iterations : fixed-point iterations of the final full-resolution refinement on the sharp
+        images (count; 10; 0 skips it).
+    sor_iterations : inner SOR sweeps per fixed-point iteration (count; 5, OpenCV's default).
+    compression : range compression of the copies used for matching, ``"log"`` or ``"clamp"``
+        (the paper clamps; the log keeps the shape of HDR highlights; :func:`compress_range`).
+    compression_log_percentile : percentile (0-100) of the positive values used as the knee
+        of the log compression (50, the median).
+    compression_clamp_percentile : percentile (0-100) used as the clamp level (95).
+    channel : grey image for matching, ``"max"`` (the largest channel, keeps coloured
+        highlights) or ``"luminance"``.
+    presmooth : Gaussian blur (px) of the images DIS sees (4), so that a small highlight that
+        moves by about its own size still overlaps its displaced copy; 0: none.
+    inversion_iterations : fixed-point iterations of :func:`destination_flow` (count; 3 remove
+        most of the error of "flow at the destination equals flow at the source"; 0: none).
+    margin : pixels added around the highlights' bounding box where the flow is computed (24).
+    min_box : smallest side (px) of that box, for the DIS pyramid (32).
+    trust_check : measure on the capture where the flow interpolates its highlights better
+        than a cross-fade and mix the two accordingly (our addition,
+        :func:`relume.upsampling.highlight_flow_trust`); false: the flow everywhere (paper).
+    trust_sigma : Gaussian blur (px) of the summed validation errors (8).
+    trust_sharpness : exponent ``p`` of the trust (4: a soft step).
+    trust_margin : factor ``b`` on the flow's error (2; a wrong flow costs more than a right
+        one gains; measured with ``benchmarks/flow_trust.py``).
+    trust_evidence : per-validation error (sRGB units) below which the flow is kept (1e-4;
+        0.02 lost the small highlights of SynthRTI material3).
+    trust_min_opposition : how nearly opposite (cosine) the two neighbours of a validation
+        direction must lie (0.85; :func:`relume.upsampling.validation_triples`).
+    trust_t_range : positions (0-1) of a validation direction on its edge that count
+        ([0.25, 0.75]: near-midpoints).
+    """
+
+    key: ClassVar[str] = "flow"
+
+    patch_size: int = setting(8, 1)
+    patch_stride: int = setting(3, 1)
+    finest_scale: int = setting(0, 0)
+    gradient_descent_iterations: int = setting(25, 0)
+    dis_refinement_iterations: int = setting(5, 0)
+    alpha: float = setting(20.0, 0.0)
+    delta: float = setting(5.0, 0.0)
+    gamma: float = setting(10.0, 0.0)
+    epsilon: float = setting(0.01, 0.0, low_open=True)
+    iterations: int = setting(10, 0)
+    sor_iterations: int = setting(5, 1)
+    compression: str = setting("log", choices=("log", "clamp"))
+    compression_log_percentile: float = setting(50.0, 0.0, 100.0, low_open=True)
+    compression_clamp_percentile: float = setting(95.0, 0.0, 100.0, low_open=True)
+    channel: str = setting("max", choices=("max", "luminance"))
+    presmooth: float = setting(4.0, 0.0)
+    inversion_iterations: int = setting(3, 0)
+    margin: int = setting(24, 0)
+    min_box: int = setting(32, 1)
+    trust_check: bool = setting(True)
+    trust_sigma: float = setting(8.0, 0.0)
+    trust_sharpness: float = setting(4.0, 0.0, low_open=True)
+    trust_margin: float = setting(2.0, 0.0, low_open=True)
+    trust_evidence: float = setting(1e-4, 0.0)
+    trust_min_opposition: float = setting(0.85, 0.0, 1.0)
+    trust_t_range: tuple[float, float] = setting((0.25, 0.75), 0.0, 1.0, ordered=True)
+
+
+@dataclass(frozen=True)
+class LevelSetConfig(Section):
+    """Level-set blending of two shadow maps (paper 5.2, after Whitaker;
+    :func:`relume.levelset.blend_shadow_maps`; the field names are its keyword arguments).
+
+    Attributes
+    ----------
+    presmooth_sigma : Gaussian smoothing (px) of the binary masks before the evolution (1;
+        the evolution needs a gradient across the mask edges).
+    dt : explicit time step (0.5; capped by :func:`relume.levelset.stable_dt`, measured stable
+        up to ``dt max|grad| = 0.54``).
+    tolerance : stop when the mean ``|u - v|`` over the evolving pixels is below it (1e-3).
+    max_iterations : hard limit on the time steps (count; 300, far above the ~50 a 10 px move
+        takes).
+    min_decrease : stop when the mean ``|u - v|`` decreases by less than this relative amount
+        in one step (1e-5: it stopped decreasing).
+    shrink_limit : a shadow whose blended area is below this share of the mean of its two
+        input areas is reported as vanished (paper 7.1; 0.5).
+    min_component_area : shadow components smaller than this (px, mean input area) are not
+        reported (8: noise).
+    keep_agreement : where the two inputs agree, keep their value (true); false takes the
+        re-quantised meeting image wherever the smoothed inputs differ.
+    """
+
+    key: ClassVar[str] = "level_sets"
+
+    presmooth_sigma: float = setting(1.0, 0.0)
+    dt: float = setting(0.5, 0.0, low_open=True)
+    tolerance: float = setting(1e-3, 0.0, low_open=True)
+    max_iterations: int = setting(300, 0)
+    min_decrease: float = setting(1e-5, 0.0, 1.0)
+    shrink_limit: float = setting(0.5, 0.0, 1.0)
+    min_component_area: int = setting(8, 0)
+    keep_agreement: bool = setting(True)
+
+
+@dataclass(frozen=True)
+class SynthesisConfig(Section):
+    """Reconstruction based on shadow maps (paper 6.1; METHOD.md "Synthesis";
+    :func:`relume.synthesis.reconstruct`, :func:`relume.synthesis.sh_extrapolate`,
+    :func:`relume.synthesis.sharp_shadow_trust`).
+
+    Attributes
+    ----------
+    shadow_blur_neighbours : directions of the upsampled set averaged into the blurred shadow
+        maps ``Sbar`` (count; paper: 10, about two thirds of a measured triangle at two
+        subdivision levels).
+    sh_neighbours : candidate samples of the two-band SH fit, the nearest measured directions
+        (count; METHOD.md: 12-20; 16).
+    min_samples : fewer selected samples than this: band 0 only (count; 6 for 4 unknowns).
+    min_weight : prior weight (0-1, from ``Sbar``) a sample needs to be selected (0.5: seen
+        more in the state than not).
+    robust : robust weights of the IRLS fit: ``"tukey"`` (one Huber step, then Tukey's
+        biweight, which rejects misclassified samples completely), ``"huber"`` or ``"none"``.
+    irls_iterations : re-weighting steps after the first solve (count; 5).
+    max_gain : upper clamp of the fitted value relative to the brightest selected sample
+        (ratio; 2 stops a badly conditioned extrapolation from running away).
+    bandwidth : angular fall-off of the sample weights, in units of the angle of the
+        ``min_samples``-th candidate (1: keeps the fit local whatever the spacing, +0.4 dB at
+        shadow boundaries on the analytic scene); null: no fall-off.
+    huber_k : Huber's tuning constant (in robust standard deviations; 1.345: 95 % efficiency
+        under Gaussian noise).
+    tukey_c : Tukey's tuning constant (robust standard deviations; 4.685: 95 % efficiency).
+    slope_ridge : relative ridge on degenerate band-1 coefficients (1e-2: a single ring of
+        lights falls back to the ring's level instead of a wild slope across elevations).
+    spread_limit : standard deviation of the sample directions (per axis, unit-vector units)
+        below which a slope counts as unknown (0.02).
+    irls_tolerance : IRLS stops once no robust weight moves by more than this (1e-3).
+    sharp_shadow_check : measure on the capture where its shadow maps are precise enough to
+        mix the hypotheses with the target's own shadow map instead of the blurred one (our
+        addition, :func:`relume.synthesis.sharp_shadow_trust`; +2.5 dB on the analytic scene);
+        false: the blur everywhere (paper).
+    sharp_trust_sigma : Gaussian blur (px) of the summed validation errors (8).
+    sharp_trust_sharpness : exponent ``p`` of the trust (4).
+    sharp_trust_margin : factor ``b`` on the sharp map's error (1.5, favouring the paper's
+        blur; the table of :func:`relume.synthesis.sharp_shadow_trust`).
+    sharp_trust_evidence : per-validation error (sRGB units) below which the blur is kept
+        (1e-4).
+    sharp_trust_min_opposition : how nearly opposite (cosine) the two neighbours of a
+        validation direction must lie (0.85).
+    sharp_trust_t_range : positions (0-1) of a validation direction on its edge that count
+        ([0.4, 0.6]: close enough to the midpoint that the level-set blend stands for it).
+    """
+
+    key: ClassVar[str] = "synthesis"
+
+    shadow_blur_neighbours: int = setting(10, 1)
+    sh_neighbours: int = setting(16, 1)
+    min_samples: int = setting(6, 1)
+    min_weight: float = setting(0.5, 0.0, 1.0, high_open=True)
+    robust: str = setting("tukey", choices=("tukey", "huber", "none"))
+    irls_iterations: int = setting(5, 0)
+    max_gain: float = setting(2.0, 0.0, low_open=True)
+    bandwidth: float | None = setting(1.0, 0.0, low_open=True)
+    huber_k: float = setting(1.345, 0.0, low_open=True)
+    tukey_c: float = setting(4.685, 0.0, low_open=True)
+    slope_ridge: float = setting(1e-2, 0.0)
+    spread_limit: float = setting(0.02, 0.0, low_open=True)
+    irls_tolerance: float = setting(1e-3, 0.0)
+    sharp_shadow_check: bool = setting(True)
+    sharp_trust_sigma: float = setting(8.0, 0.0)
+    sharp_trust_sharpness: float = setting(4.0, 0.0, low_open=True)
+    sharp_trust_margin: float = setting(1.5, 0.0, low_open=True)
+    sharp_trust_evidence: float = setting(1e-4, 0.0)
+    sharp_trust_min_opposition: float = setting(0.85, 0.0, 1.0)
+    sharp_trust_t_range: tuple[float, float] = setting((0.4, 0.6), 0.0, 1.0, ordered=True)
+
+    def fit_options(self) -> dict:
+        """The keyword arguments of :func:`relume.synthesis.reconstruct` (the SH fit)."""
+        return self.options("sh_neighbours", "min_samples", "min_weight", "robust",
+                            "irls_iterations", "max_gain", "bandwidth", "huber_k", "tukey_c",
+                            "slope_ridge", "spread_limit", "irls_tolerance")
+
+
+@dataclass(frozen=True)
+class PriorsConfig(Section):
+    """Regularisation with image-based priors (paper 6.2; METHOD.md "Synthesis";
+    :func:`relume.synthesis.regularise`, :func:`relume.synthesis.prior_sources`).
+
+    Attributes
+    ----------
+    enabled : run the regularisation (the paper's method; false gives ``superres-nopriors``).
+    window_radius : radius L (px) of the windows (3: 7x7, as in the hole filling).
+    iterations : regularisation iterations (count; paper: 3).
+    sigma_percentile : the vote weights are ``exp(-d / (2 sigma^2))`` with sigma^2 this
+        percentile (0-100) of the match distances (5, not Wexler's 75: the estimate is already
+        close, and 75 softened hard shadow edges by 0.5 dB on the analytic scene).
+    patch_iterations : PatchMatch passes per iteration (count; 1, the field carries over).
+    search_radius : random-search radius (px); null: two window widths, ``2 (2 L + 1)``
+        (the images are registered, so the right exemplar is close to the same pixel).
+    locality : displacement penalty: a shift of one window radius costs this share of the
+        mean squared intensity (0.05).
+    samples : random-search tries per radius (count; 1).
+    tile : side (px) of the tiles the search works in (64; each tile searches its own box).
+    sources : neighbouring measured images used as priors (count; paper 6.2 "neighbouring
+        light conditions suffice"; 6: the triangle's corners and the next nearest).
+    """
+
+    key: ClassVar[str] = "priors"
+
+    enabled: bool = setting(True)
+    window_radius: int = setting(3, 1)
+    iterations: int = setting(3, 0)
+    sigma_percentile: float = setting(5.0, 0.0, 100.0, low_open=True)
+    patch_iterations: int = setting(1, 1)
+    search_radius: int | None = setting(None, 1)
+    locality: float = setting(0.05, 0.0)
+    samples: int = setting(1, 1)
+    tile: int = setting(64, 1)
+    sources: int = setting(6, 1)
+
+    def regularise_options(self) -> dict:
+        """The keyword arguments of :func:`relume.synthesis.regularise` but the seed."""
+        return {"radius": self.window_radius, "iterations": self.iterations,
+                **self.options("sigma_percentile", "patch_iterations", "search_radius",
+                               "locality", "samples", "tile")}
+
+
+@dataclass(frozen=True)
+class OutputConfig(Section):
+    """What ``relume upsample`` writes (:func:`relume.pipeline.upsample`).
+
+    Attributes
+    ----------
+    format : ``"exr"`` (linear float EXR images, the default: no loss), ``"png16"`` (sRGB
+        16-bit PNG) or ``"zarr"`` (one linear float32 store).
+    """
+
+    key: ClassVar[str] = "output"
+
+    format: str = setting("exr", choices=("exr", "png16", "zarr"))
+
+
+@dataclass(frozen=True)
+class ExecutionConfig(Section):
+    """How the work is spread over cores (our addition; :mod:`relume.executor`). None of it
+    changes a result byte, so it is left out of the resume hash and of ``field.json``.
+
+    Attributes
+    ----------
+    backend : ``"serial"``, ``"thread"`` or ``"process"``: the executor that maps the
+        per-image and per-edge tasks.
+    workers : workers of that executor (count); 0 means all cores.
+    start_method : how worker processes start: ``"auto"``, ``"spawn"``, ``"fork"`` or
+        ``"forkserver"``.
+    """
+
+    key: ClassVar[str] = "execution"
+
+    backend: str = setting("process", choices=("serial", "thread", "process"))
+    workers: int = setting(0, 0)
+    start_method: str = setting("auto", choices=("auto", "spawn", "fork", "forkserver"))
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole configuration
+# ---------------------------------------------------------------------------------------------
+
+#: Old flat keys (before the sections) and where they live now, for the error message.
+_RENAMED = {
+    "shadow_cosine_prior": "shadows.cosine_prior",
+    "shadow_level_quantile": "shadows.level_quantile",
+    "shadow_level_factor": "shadows.level_factor",
+    "highlight_flow_check": "flow.trust_check",
+    "shadow_sharpness_check": "synthesis.sharp_shadow_check",
+    "prior_window_radius": "priors.window_radius",
+    "prior_iterations": "priors.iterations",
+    "priors": "priors.enabled",
+    "format": "output.format",
+    "workers": "execution.workers",
+}
+
+
+@dataclass(frozen=True)
+class Config(Section):
+    """Every parameter of the superresolution method (paper sections 4-6; METHOD.md).
+
+    Attributes
+    ----------
+    levels : subdivision rounds of the light mesh (count; paper: 2, ~230 -> ~3500 directions;
+        0 synthesises nothing new; at most 4, ~60 000 directions).
+    seed : seed of every random choice (the patch searches of hole filling and priors), for
+        byte-identical reruns; 0-2^32-1.
+    segmentation, hole_filling, shadows, flow, level_sets, synthesis, priors, output,
+    execution : the sections (see their classes).
+    """
+
+    levels: int = setting(2, 0, 4)
+    seed: int = setting(0, 0, 2 ** 32 - 1)
+    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    hole_filling: HoleFillingConfig = field(default_factory=HoleFillingConfig)
+    shadows: ShadowsConfig = field(default_factory=ShadowsConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    level_sets: LevelSetConfig = field(default_factory=LevelSetConfig)
+    synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)
+    priors: PriorsConfig = field(default_factory=PriorsConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
 
     def to_dict(self) -> dict:
-        """The configuration as a plain dictionary."""
+        """The configuration as plain nested dictionaries (pairs as tuples)."""
         return asdict(self)
 
+    def method_dict(self) -> dict:
+        """Everything that can change a result byte: :meth:`to_dict` without ``execution``
+        (what the resume hash covers and ``field.json`` records)."""
+        values = self.to_dict()
+        del values["execution"]
+        return values
+
     def to_json(self) -> str:
-        """The configuration as sorted, indented JSON."""
+        """The configuration as sorted, indented JSON (:meth:`from_dict` reads it back)."""
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "Config":
-        """Build a configuration; unknown keys are an error that lists the known ones."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown configuration key(s) {', '.join(unknown)}; known: "
-                             f"{', '.join(sorted(known))}")
-        return cls(**values)
+    def from_dict(cls, values: Mapping[str, Any]) -> "Config":
+        """Build a configuration from nested dictionaries; missing keys keep their defaults,
+        unknown keys (at any level) are a ConfigError listing the valid ones."""
+        return _build(cls, values)
 
     @classmethod
     def from_file(cls, path: str | Path) -> "Config":
-        """Read a configuration JSON file."""
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a configuration JSON file; every error message starts with the file name (and
+        the line, for a syntax error)."""
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as error:
+            reason = getattr(error, "strerror", None) or str(error)
+            raise ConfigError(f"{path}: cannot read the configuration file ({reason})") from None
+        try:
+            values = json.loads(text, object_pairs_hook=_without_duplicates)
+        except json.JSONDecodeError as error:
+            raise ConfigError(f"{path}, line {error.lineno}, column {error.colno}: not valid "
+                              f"JSON ({error.msg})") from None
+        except ConfigError as error:
+            raise ConfigError(f"{path}: {error}") from None
+        try:
+            return cls.from_dict(values)
+        except ConfigError as error:
+            raise ConfigError(f"{path}: {error}") from None
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "Config":
+        """A copy with some settings replaced, by dotted key, checked like a file:
+        ``config.with_overrides({"levels": 1, "priors.enabled": False})``."""
+        values = self.to_dict()
+        for key, value in overrides.items():
+            *sections, name = key.split(".")
+            target = values
+            for part in sections:
+                target = target.get(part) if isinstance(target, dict) else None
+            if not isinstance(target, dict) or name not in target \
+                    or isinstance(target[name], dict):
+                section = (sections or [name])[0] + "."
+                valid = [k for k in _leaf_keys(type(self)) if k.startswith(section)]
+                raise ConfigError(f"unknown configuration key {key!r}; valid keys: "
+                                  f"{', '.join(valid or _leaf_keys(type(self)))}")
+            target[name] = value
+        return type(self).from_dict(values)
+
+
+def _section_types(cls) -> dict[str, type]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in fields(cls)
+            if isinstance(hints[f.name], type) and issubclass(hints[f.name], Section)}
+
+
+def _leaf_keys(cls, prefix: str = "") -> list[str]:
+    sections = _section_types(cls)
+    keys = []
+    for f in fields(cls):
+        if f.name in sections:
+            keys += _leaf_keys(sections[f.name], f"{prefix}{f.name}.")
+        else:
+            keys.append(prefix + f.name)
+    return keys
+
+
+def _build(cls, values, prefix: str = ""):
+    """``cls(**values)`` with the sections built from their dictionaries, recursively."""
+    where = prefix.rstrip(".") or "the configuration"
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{where} must be a JSON object {{...}}, got {values!r}")
+    names = [f.name for f in fields(cls)]
+    unknown = [key for key in values if key not in names]
+    if unknown:
+        hints = [f"{key} is now {_moved(key)}" for key in unknown if prefix == "" and _moved(key)]
+        raise ConfigError(f"unknown configuration key(s) {', '.join(prefix + k for k in unknown)}"
+                          + (f" ({'; '.join(hints)})" if hints else "")
+                          + f"; valid keys in {where}: {', '.join(names)}")
+    sections = _section_types(cls)
+    kwargs = {key: _build(sections[key], value, f"{prefix}{key}.") if key in sections else value
+              for key, value in values.items()}
+    return cls(**kwargs)
+
+
+def _moved(key: str) -> str | None:
+    """Where an old flat key lives now, if anywhere."""
+    if key in _RENAMED:
+        return _RENAMED[key]
+    for name, section in _section_types(Config).items():
+        if key in {f.name for f in fields(section)}:
+            return f"{name}.{key}"
+    return None
+
+
+def _without_duplicates(pairs):
+    keys = [key for key, _ in pairs]
+    repeated = sorted({key for key in keys if keys.count(key) > 1})
+    if repeated:
+        raise ConfigError(f"key(s) {', '.join(repeated)} given twice in one object")
+    return dict(pairs)
+
+
+#: The default configuration; the functions of the method take their defaults from it.
+DEFAULTS = Config()

@@ -28,6 +28,7 @@ def run_demo(output: Path, lights: int = 120, test_lights: int = 30, width: int 
     """Render, evaluate and write the demo (see the module docstring); returns the report."""
     from relume.capture import save
     from relume.imageio import atomic_path
+    from relume.outputs import writing
     from relume.sphere import plot_directions
     from relume.synthetic import default_scene, dome_directions, midpoint_directions, render_field
 
@@ -37,7 +38,8 @@ def run_demo(output: Path, lights: int = 120, test_lights: int = 30, width: int 
     echo(f"rendering {lights} training and {len(test_dirs)} test lights at {width}x{height} ...")
     train = render_field(scene, train_dirs)
     test = render_field(scene, test_dirs, names=[f"test_{i:03d}.exr" for i in range(len(test_dirs))])
-    output.mkdir(parents=True, exist_ok=True)
+    with writing(output):
+        output.mkdir(parents=True, exist_ok=True)
     save(train, output / "capture", overwrite=True)
     save(test, output / "test", overwrite=True)
     echo("evaluating " + ", ".join(methods) + " ...")
@@ -48,8 +50,9 @@ def run_demo(output: Path, lights: int = 120, test_lights: int = 30, width: int 
         tmp.write_text(table + "\n")
     write_json(report, output / "results.json")
     write_comparison(output / "comparison.png", train, test, report)
-    plot_directions(np.vstack([train_dirs, test_dirs]), path=output / "directions.png",
-                    title=f"{lights} training + {len(test_dirs)} test lights")
+    with atomic_path(output / "directions.png") as tmp:
+        plot_directions(np.vstack([train_dirs, test_dirs]), path=tmp,
+                        title=f"{lights} training + {len(test_dirs)} test lights")
     settings = {"lights": lights, "test_lights": len(test_dirs), "width": width, "height": height,
                 "methods": list(methods), "scene": "relume.synthetic.default_scene(seed=0)"}
     with atomic_path(output / "config.json") as tmp:

@@ -14,6 +14,14 @@ class UserError(Exception):
     path. The command line prints the message as it is and exits with status 2."""
 
 
+def _explain(problem: str, path: str | None, line: int | None, fix: str | None) -> str:
+    """``PATH, line N: problem`` followed by ``fix: ...`` on its own line."""
+    where = ""
+    if path is not None:
+        where = path + (f", line {line}" if line is not None else "") + ": "
+    return where + problem + (f"\n  fix: {fix}" if fix else "")
+
+
 class CaptureError(UserError, ValueError):
     """A capture (light file, images, store) cannot be used as it is.
 
@@ -27,13 +35,7 @@ class CaptureError(UserError, ValueError):
         self.path = None if path is None else str(path)
         self.line = line
         self.fix = fix
-        where = ""
-        if self.path is not None:
-            where = self.path + (f", line {line}" if line is not None else "") + ": "
-        message = where + problem
-        if fix:
-            message += f"\n  fix: {fix}"
-        super().__init__(message)
+        super().__init__(_explain(problem, self.path, line, fix))
 
 
 class ModelError(UserError, ValueError):
@@ -48,3 +50,17 @@ class ConfigError(UserError, ValueError):
 class OptionError(UserError, ValueError):
     """A command-line option (or the equivalent API argument) has a value that cannot be used;
     the message names the option and an example of a valid value."""
+
+
+class OutputError(UserError, OSError):
+    """An output cannot be written where it was asked for: it exists (and ``overwrite`` was not
+    given), its folder cannot be created, permission is denied, the disk is full. The message
+    names the path, the reason and the fix. Also an :class:`OSError`, so ``except OSError``
+    still catches a write that failed."""
+
+    def __init__(self, problem: str, path: str | Path | None = None,
+                 fix: str | None = None) -> None:
+        self.problem = problem
+        self.path = None if path is None else str(path)
+        self.fix = fix
+        super().__init__(_explain(problem, self.path, None, fix))

@@ -30,13 +30,25 @@ from typing import Callable
 import numpy as np
 
 from relume.color import luminance
+from relume.errors import CaptureError, OptionError
 from relume.field import ReflectanceField
 from relume import metrics
 
 CLASSIC_METHODS = ("nearest", "linear", "ptm", "hsh2", "hsh3", "rbf")
-F_HIGHLIGHT = 3.0      # METHOD.md's pick inside the paper's "2 or 4"
-F_LIT = 0.75           # METHOD.md's pick inside the paper's 0.66-0.9
+
+# The evaluation protocol: which pixels the region PSNRs score. These are NOT settings of the
+# method and must never follow relume.config (nor be imported from it): every method, now and
+# after any later change of the segmentation's configuration, is scored on the same pixels, so
+# results in benchmarks/results/ stay comparable. Their values were METHOD.md's picks when the
+# protocol was fixed.
+PROTOCOL_F_HIGHLIGHT = 3.0          # highlight regions: lum(G) > 3 P_train (paper: 2 or 4)
+PROTOCOL_REFERENCE_QUANTILE = 0.9   # rank quantile of P_train (the paper's P_230 of 256)
+PROTOCOL_HIGHLIGHT_DILATION = 5     # box (px) dilating the highlight regions
+PROTOCOL_F_LIT = 0.75               # shadow edges: corners' max / min above 1 / 0.75
+PROTOCOL_SHADOW_EDGE_DILATION_PX = 3
 LUMINANCE_EPSILON = 1e-4   # keeps max/min finite on black pixels
+MIN_IMAGE_SIDE = 7         # SSIM's 7x7 window (scikit-image's default) must fit in the image
+ERROR_FIGURE = "error_maps.png"   # written into the ``figures`` folder
 
 Predictor = Callable[[ReflectanceField, np.ndarray], np.ndarray]
 
@@ -53,11 +65,13 @@ def predict_classic(method: str) -> Predictor:
 
 
 def predict_superres(priors: bool) -> Predictor:
-    """The superresolution field (paper sections 4-6), with or without image-based priors."""
+    """The superresolution field (paper sections 4-6) with the default configuration, with or
+    without image-based priors."""
     def predict(train: ReflectanceField, directions: np.ndarray):
+        from relume.config import DEFAULTS
         from relume.pipeline import predict_superres as run
 
-        return run(train, directions, priors=priors)
+        return run(train, directions, DEFAULTS.with_overrides({"priors.enabled": priors}))
     predict.__name__ = "predict_superres" + ("" if priors else "_nopriors")
     return predict
 
@@ -68,30 +82,34 @@ PREDICTORS["superres-nopriors"] = predict_superres(priors=False)
 
 
 def parse_methods(text: str | list[str]) -> list[str]:
-    """``"nearest,linear"`` to a list of known method names (ValueError names unknown ones)."""
+    """``"nearest,linear"`` to a list of known method names (OptionError names unknown ones)."""
     names = [m.strip() for m in text.split(",")] if isinstance(text, str) else list(text)
     names = [m for m in names if m]
     unknown = [m for m in names if m not in PREDICTORS]
     if unknown or not names:
-        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; known: "
-                         f"{', '.join(PREDICTORS)}")
+        raise OptionError(f"--methods {text!r}: unknown method(s) "
+                          f"{', '.join(unknown) or '(none given)'}; known: {', '.join(PREDICTORS)} "
+                          "(e.g. --methods nearest,linear,ptm)")
     return names
 
 
-def highlight_regions(truth: np.ndarray, train: ReflectanceField, f_highlight: float = F_HIGHLIGHT,
-                      dilation: int = 5) -> np.ndarray:
-    """Highlight pixels of every test image: ``lum(G) > f_highlight * P_train``, dilated."""
+def highlight_regions(truth: np.ndarray, train: ReflectanceField,
+                      f_highlight: float = PROTOCOL_F_HIGHLIGHT,
+                      dilation: int = PROTOCOL_HIGHLIGHT_DILATION) -> np.ndarray:
+    """Highlight pixels of every test image: ``lum(G) > f_highlight * P_train``, dilated
+    (``P_train`` at the protocol's quantile, whatever the method's configuration says)."""
     import cv2
     from relume.segmentation import reference_image
 
-    reference = reference_image(train.images)
+    reference = reference_image(train.images, PROTOCOL_REFERENCE_QUANTILE)
     kernel = np.ones((dilation, dilation), np.uint8)
     masks = luminance(truth) > f_highlight * np.maximum(reference, LUMINANCE_EPSILON)
     return np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in masks])
 
 
-def shadow_edge_regions(train: ReflectanceField, directions: np.ndarray, f_lit: float = F_LIT,
-                        dilation_px: int = 3) -> np.ndarray:
+def shadow_edge_regions(train: ReflectanceField, directions: np.ndarray,
+                        f_lit: float = PROTOCOL_F_LIT,
+                        dilation_px: int = PROTOCOL_SHADOW_EDGE_DILATION_PX) -> np.ndarray:
     """Shadow-edge pixels of every test direction: where the measured corners of its triangle
     disagree (``max / min`` luminance above ``1 / f_lit``), dilated by ``dilation_px``."""
     import cv2
@@ -147,7 +165,15 @@ def evaluate(train: ReflectanceField, test: ReflectanceField, methods: list[str]
     """
     methods = parse_methods(methods)
     if train.shape != test.shape:
-        raise ValueError(f"training images are {train.shape} but test images are {test.shape}")
+        raise CaptureError(f"the test images are {test.shape[1]}x{test.shape[0]} with "
+                           f"{test.shape[2]} channel(s) but the training images "
+                           f"{train.shape[1]}x{train.shape[0]} with {train.shape[2]}",
+                           test.metadata.get("source"),
+                           fix="use a test capture of the same object, size and crop")
+    if min(test.shape[:2]) < MIN_IMAGE_SIDE:
+        raise CaptureError(f"the images are {test.shape[1]}x{test.shape[0]}: the bench's SSIM "
+                           f"needs at least {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} pixels",
+                           test.metadata.get("source"), fix="use a larger --crop or --scale")
     peak = metrics.linear_peak(test.images)
     highlights = highlight_regions(test.images, train)
     shadow_edges = shadow_edge_regions(train, test.directions)
@@ -170,7 +196,7 @@ def evaluate(train: ReflectanceField, test: ReflectanceField, methods: list[str]
                  "names": test.names},
     }
     if figures is not None:
-        write_error_figure(Path(figures) / "error_maps.png", test, predictions, results)
+        write_error_figure(Path(figures) / ERROR_FIGURE, test, predictions, results)
     return report
 
 
@@ -209,9 +235,11 @@ def format_table(report: dict) -> str:
 def write_json(report: dict, path: str | Path) -> None:
     """Write the report as JSON, atomically."""
     from relume.imageio import atomic_path
+    from relume.outputs import writing
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(report, indent=2) + "\n")
 
@@ -225,6 +253,7 @@ def write_error_figure(path: Path, test: ReflectanceField, predictions: dict, re
     import matplotlib.pyplot as plt
     from relume.color import to_srgb8
     from relume.imageio import atomic_path
+    from relume.outputs import writing
 
     order = np.argsort([r["psnr"] for r in next(iter(results.values()))["per_image"]])
     picks = sorted(set(order[np.linspace(0, len(order) - 1, min(rows, len(order))).astype(int)]))
@@ -244,7 +273,8 @@ def write_error_figure(path: Path, test: ReflectanceField, predictions: dict, re
             axes[2 * r + 1, c].set_title("|error| x4", fontsize=7)
             axes[2 * r + 1, c].axis("off")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)

@@ -13,6 +13,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from relume.errors import OptionError
+
 
 @dataclass
 class ReflectanceField:
@@ -84,7 +86,8 @@ class ReflectanceField:
         """Split into (training, held-out): lights with 0-based index ``i % every == 0``
         are held out (METHOD.md, "Evaluation protocol")."""
         if every < 2:
-            raise ValueError(f"holdout needs every >= 2, got {every}")
+            raise OptionError(f"--holdout {every}: holding out every K-th light needs K >= 2 "
+                              "(e.g. --holdout 4)")
         index = np.arange(self.n)
         test = index[index % every == 0]
         train = index[index % every != 0]

@@ -69,12 +69,11 @@ nonzero pixels of both maps plus a margin; outside it the result is zero.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
 from relume.color import luminance
+from relume.config import DEFAULTS, FlowConfig
 
 __all__ = [
     "FlowParameters",
@@ -88,77 +87,14 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class FlowParameters:
-    """Parameters of the flow and of the highlight interpolation (paper section 5.1).
-
-    Parameters
-    ----------
-    patch_size : int
-        DIS patch size in pixels (default 8, the MEDIUM preset).
-    patch_stride : int
-        DIS patch stride in pixels (default 3, the MEDIUM preset; smaller is denser).
-    finest_scale : int
-        Finest pyramid level DIS works on (default 0 = full resolution; MEDIUM uses 1). Highlights
-        of the near-mirror spheres are only a few pixels across, so half resolution loses them.
-    gradient_descent_iterations : int
-        DIS inverse-search iterations per patch (default 25, MEDIUM).
-    dis_refinement_iterations : int
-        Variational refinement iterations DIS runs at each pyramid level (default 5, MEDIUM).
-    alpha : float
-        Weight of the smoothness term of the Brox energy (default 20, OpenCV's default).
-    delta : float
-        Weight of the grey-value (colour) constancy term (default 5, OpenCV's default).
-    gamma : float
-        Weight of the gradient constancy term (default 10, OpenCV's default).
-    epsilon : float
-        Shift of the robust penaliser ``sqrt(s^2 + eps^2)`` (default 0.01).
-    iterations : int
-        Fixed-point (outer) iterations of the final full-resolution ``VariationalRefinement``
-        (default 10; 0 skips it).
-    sor_iterations : int
-        Inner SOR sweeps per fixed-point iteration (default 5, OpenCV's default).
-    compression : str
-        Range compression for matching, ``"log"`` or ``"clamp"`` (see :func:`compress_range`;
-        default ``"log"``).
-    channel : str
-        Grey image for matching: ``"luminance"`` (Rec. 709) or ``"max"`` (the largest channel,
-        which keeps coloured highlights; default ``"max"``).
-    presmooth : float
-        Standard deviation (pixels) of a Gaussian blur of the matching images seen by DIS
-        (default 4; 0 = none); the final refinement sees the sharp images. The blur widens
-        small highlights so that one that moves by about its own size still overlaps its
-        displaced copy (Brox et al. pre-smooth too); the sharp refinement restores precision.
-    inversion_iterations : int
-        Fixed-point iterations of :func:`destination_flow` (default 3; 0 = flow at the
-        destination equals flow at the source).
-    margin : int
-        Pixels added around the bounding box of the nonzero pixels of both maps (default 24).
-    min_box : int
-        Smallest side of the working box, for the DIS pyramid (default 32).
-    """
-
-    patch_size: int = 8
-    patch_stride: int = 3
-    finest_scale: int = 0
-    gradient_descent_iterations: int = 25
-    dis_refinement_iterations: int = 5
-    alpha: float = 20.0
-    delta: float = 5.0
-    gamma: float = 10.0
-    epsilon: float = 0.01
-    iterations: int = 10
-    sor_iterations: int = 5
-    compression: str = "log"
-    channel: str = "max"
-    presmooth: float = 4.0
-    inversion_iterations: int = 3
-    margin: int = 24
-    min_box: int = 32
+#: The flow's parameters are the configuration's ``flow`` section (one class, two names).
+FlowParameters = FlowConfig
 
 
-def compress_range(h: np.ndarray, mode: str = "log", log_percentile: float = 50.0,
-                   clamp_percentile: float = 95.0) -> np.ndarray:
+def compress_range(h: np.ndarray, mode: str = DEFAULTS.flow.compression,
+                   log_percentile: float = DEFAULTS.flow.compression_log_percentile,
+                   clamp_percentile: float = DEFAULTS.flow.compression_clamp_percentile
+                   ) -> np.ndarray:
     """Range-compressed 8-bit copies of grey highlight maps, for matching (paper section 5.1).
 
     The paper clamps the HDR highlights to make matching easier. All maps in ``h`` share one
@@ -197,7 +133,7 @@ def compress_range(h: np.ndarray, mode: str = "log", log_percentile: float = 50.
     return np.clip(np.rint(v * (255.0 / top)), 0, 255).astype(np.uint8)
 
 
-def matching_image(h: np.ndarray, channel: str = "max") -> np.ndarray:
+def matching_image(h: np.ndarray, channel: str = DEFAULTS.flow.channel) -> np.ndarray:
     """The grey image of a highlight map used for matching.
 
     Parameters
@@ -316,7 +252,8 @@ def warp(image: np.ndarray, flow: np.ndarray, t: float = 1.0) -> np.ndarray:
     return out.reshape(image.shape)
 
 
-def destination_flow(flow: np.ndarray, t: float = 0.5, iterations: int = 3) -> np.ndarray:
+def destination_flow(flow: np.ndarray, t: float = 0.5,
+                     iterations: int = DEFAULTS.flow.inversion_iterations) -> np.ndarray:
     """Backward displacement, on the intermediate grid, of a forward flow moved by ``t``.
 
     A source point ``x`` moves to ``y = x + t F(x)``. Returns ``D`` with ``x = y + D(y)``,
@@ -347,7 +284,8 @@ def destination_flow(flow: np.ndarray, t: float = 0.5, iterations: int = 3) -> n
     return d
 
 
-def support_box(mask: np.ndarray, margin: int = 24, min_size: int = 32) -> tuple[slice, slice] | None:
+def support_box(mask: np.ndarray, margin: int = DEFAULTS.flow.margin,
+                min_size: int = DEFAULTS.flow.min_box) -> tuple[slice, slice] | None:
     """Bounding box of the true pixels of ``mask`` grown by ``margin``, at least ``min_size``
     on a side (as far as the image allows); ``None`` when ``mask`` has no true pixel.
 
@@ -411,7 +349,9 @@ def interpolate_highlights(h_i: np.ndarray, h_j: np.ndarray, params: FlowParamet
         return out
     if not on_i.any() or not on_j.any():
         return ((1.0 - t) * h_i + t * h_j).astype(np.float32)
-    c_i, c_j = compress_range(np.stack([g_i[box], g_j[box]]), params.compression)
+    c_i, c_j = compress_range(np.stack([g_i[box], g_j[box]]), params.compression,
+                              params.compression_log_percentile,
+                              params.compression_clamp_percentile)
     d_ij = destination_flow(estimate_flow(c_i, c_j, params), t, params.inversion_iterations)
     d_ji = destination_flow(estimate_flow(c_j, c_i, params), 1.0 - t, params.inversion_iterations)
     out[box] = (1.0 - t) * warp(h_i[box], d_ij) + t * warp(h_j[box], d_ji)

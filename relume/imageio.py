@@ -25,6 +25,7 @@ import numpy as np
 
 from relume.color import linear_to_srgb, srgb_to_linear
 from relume.errors import CaptureError
+from relume.outputs import output_error, writing
 
 READABLE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr", ".hdr")
 LINEAR_EXTENSIONS = (".exr", ".hdr")
@@ -262,7 +263,8 @@ def write_image(path: str | Path, image: np.ndarray, encoding: str = "srgb",
     if image.ndim == 2:
         image = image[..., None]
     suffix = path.suffix.lower()
-    path.parent.mkdir(parents=True, exist_ok=True)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         if suffix == ".exr":
             _write_exr(tmp, image, half=exr_half)
@@ -317,24 +319,31 @@ def _write_exr(tmp: Path, image: np.ndarray, half: bool) -> None:
 
 class atomic_path:
     """Context manager: yields a temporary path beside ``path``; renames it into place on
-    success and removes it on failure, so a reader never sees a half-written file."""
+    success and removes it on failure, so a reader never sees a half-written file. The
+    operating system's refusals to write (no permission, disk full, ...) are reported as an
+    :class:`~relume.errors.OutputError` naming ``path``."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
 
     def __enter__(self) -> Path:
-        fd, name = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=self.path.suffix,
-                                    dir=self.path.parent)
+        with writing(self.path):
+            fd, name = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=self.path.suffix,
+                                        dir=self.path.parent)
         os.close(fd)
         self.tmp = Path(name)
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            os.chmod(self.tmp, 0o644)
-            os.replace(self.tmp, self.path)
-        else:
+        try:
+            if exc_type is None:
+                with writing(self.path):
+                    os.chmod(self.tmp, 0o644)
+                    os.replace(self.tmp, self.path)
+        finally:
             self.tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and (error := output_error(exc, self.path)) is not None:
+            raise error from exc
 
 
 def read_envmap(path: str | Path) -> np.ndarray:

@@ -34,17 +34,22 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from relume.config import DEFAULTS
 from relume.patches import NNF, candidate_centres, patchmatch, vote
 
-ITERATIONS_PER_LEVEL = 5    # EM iterations (search + vote) per pyramid level
-SEARCH_ITERATIONS = 3       # PatchMatch passes per EM iteration (each starts from the last NNF)
+#: The defaults: the configuration's ``hole_filling`` section.
+_FILL = DEFAULTS.hole_filling
 
 
 def fill_holes(image: np.ndarray, hole: np.ndarray, exemplars: np.ndarray | None = None,
-               exemplar_valid: np.ndarray | None = None, radius: int = 3,
-               levels: int | None = None, iterations_per_level: int = ITERATIONS_PER_LEVEL,
-               search_iterations: int = SEARCH_ITERATIONS, sigma_percentile: float = 75.0,
-               locality: float = 1.0, source_margin: int | None = 4, seed: int = 0) -> np.ndarray:
+               exemplar_valid: np.ndarray | None = None, radius: int = _FILL.radius,
+               levels: int | None = _FILL.pyramid_levels,
+               iterations_per_level: int = _FILL.iterations_per_level,
+               search_iterations: int = _FILL.search_iterations,
+               sigma_percentile: float = _FILL.sigma_percentile,
+               locality: float = _FILL.locality, source_margin: int | None = _FILL.source_margin,
+               seed: int = 0, telea_radius: float = _FILL.telea_radius,
+               image_index: int = 0) -> np.ndarray:
     """Fill ``hole`` with texture from the image and the exemplars (paper section 4.1, after
     Wexler et al. 2004; the iteration is the one of paper section 6.2, eq. 3).
 
@@ -69,7 +74,13 @@ def fill_holes(image: np.ndarray, hole: np.ndarray, exemplars: np.ndarray | None
         a source window ``sqrt(H * W)`` pixels away pays ``locality * V``. Default 1.
     source_margin : crop margin around each hole group, in windows; sources are limited to
         that crop (paper: favour close-by regions). None: whole image. Default 4.
-    seed : seed of the randomised search; the result is deterministic for it.
+    seed : the run's seed. The randomised search draws numbers keyed by ``seed``,
+        ``image_index``, the pixel's position in the image, the pyramid level and the
+        iteration (:func:`relume.patches.patchmatch`), so a pixel draws the same numbers
+        whichever hole group or crop it is filled in; the result is deterministic for them.
+    telea_radius : neighbourhood radius (px) of the Telea fill that starts the coarsest level
+        (:func:`diffusion_fill`). Default 3.
+    image_index : which image of the capture is filled (in the key of the draws). Default 0.
 
     Returns
     -------
@@ -83,12 +94,13 @@ def fill_holes(image: np.ndarray, hole: np.ndarray, exemplars: np.ndarray | None
     known = ~hole & np.isfinite(image).all(axis=-1)
     variance = float(image[known].var(axis=0).sum()) if known.any() else 0.0
     locality_abs = float(locality) * variance
-    for group, (ys, xs, own) in enumerate(_hole_groups(hole, radius, source_margin)):
+    for ys, xs, own in _hole_groups(hole, radius, source_margin):
         fill = hole[ys, xs]
         loc = locality_abs * fill.size / float(hole.size)   # patchmatch divides by crop area
         result = _fill_crop(sources[:, ys, xs], valid[:, ys, xs], fill, radius, levels,
                             iterations_per_level, search_iterations, sigma_percentile, loc,
-                            seed + 7919 * group)
+                            seed, image_index, (ys.start, xs.start),
+                            telea_radius=telea_radius)
         region = out[ys, xs]          # a view: writes go to ``out``
         region[own] = result[own]
     return out[..., 0] if grey else out
@@ -149,8 +161,12 @@ def _hole_groups(hole: np.ndarray, radius: int, source_margin: int | None):
 
 
 def _fill_crop(sources, valid, fill, radius, levels, iterations, search_iterations,
-               sigma_percentile, locality, seed):
-    """Coarse-to-fine Wexler iteration on one crop; ``sources[0]`` is the image itself."""
+               sigma_percentile, locality, seed, image_index, origin,
+               telea_radius=_FILL.telea_radius):
+    """Coarse-to-fine Wexler iteration on one crop; ``sources[0]`` is the image itself and
+    ``origin`` the crop's top-left in it. The draws at pyramid level ``level`` are keyed by
+    the pixel's position in that level of the image (``origin`` halved ``level`` times, exact
+    when the crop starts on that level's grid) and by the pass ``(level, it)``."""
     pyramid = masked_pyramid(sources, valid, fill, radius, levels)
     window = np.ones((2 * radius + 1, 2 * radius + 1), bool)
     estimate = None
@@ -158,7 +174,7 @@ def _fill_crop(sources, valid, fill, radius, levels, iterations, search_iteratio
     for level in range(len(pyramid) - 1, -1, -1):
         src, src_valid, fill_l = pyramid[level]
         if estimate is None:
-            estimate = diffusion_fill(src[0], fill_l)
+            estimate = diffusion_fill(src[0], fill_l, telea_radius)
         else:
             up = upsample(estimate, fill_l.shape)
             estimate = src[0].copy()
@@ -168,7 +184,9 @@ def _fill_crop(sources, valid, fill, radius, levels, iterations, search_iteratio
         for it in range(iterations):
             nnf = patchmatch(estimate, src, radius=radius, iterations=search_iterations,
                              target_mask=centres, source_valid=src_valid, locality=locality,
-                             seed=seed + 1009 * level + it, init=nnf)
+                             seed=seed, image=image_index,
+                             origin=(origin[0] >> level, origin[1] >> level),
+                             pass_index=level * iterations + it, init=nnf)
             estimate, _ = vote(nnf, src, estimate, fill_l, radius=radius,
                                sigma_percentile=sigma_percentile)
     return estimate
@@ -242,7 +260,8 @@ def masked_pyramid(sources, valid, fill, radius, levels=None):
     return pyramid
 
 
-def diffusion_fill(image: np.ndarray, fill: np.ndarray) -> np.ndarray:
+def diffusion_fill(image: np.ndarray, fill: np.ndarray,
+                   radius: float = _FILL.telea_radius) -> np.ndarray:
     """Smooth initial guess for the coarsest level (Telea's fast marching, ``cv2.inpaint``,
     channel by channel); Wexler et al. only need a rough start there.
 
@@ -250,6 +269,7 @@ def diffusion_fill(image: np.ndarray, fill: np.ndarray) -> np.ndarray:
     ----------
     image : (h, w, C) float32.
     fill : (h, w) bool pixels to fill.
+    radius : Telea's neighbourhood radius (px).
 
     Returns
     -------
@@ -261,7 +281,7 @@ def diffusion_fill(image: np.ndarray, fill: np.ndarray) -> np.ndarray:
     if fill.all():
         return out
     for c in range(image.shape[2]):
-        out[..., c] = telea(out[..., c], mask)
+        out[..., c] = telea(out[..., c], mask, radius)
     out[~fill] = image[~fill]
     return out
 
@@ -289,7 +309,8 @@ def upsample_nnf(nnf: NNF, shape: tuple[int, int]) -> NNF:
                distance=np.full(shape, np.inf, np.float32), scale=np.ones(shape, np.float32))
 
 
-def telea(channel: np.ndarray, mask: np.ndarray, radius: float = 3.0) -> np.ndarray:
+def telea(channel: np.ndarray, mask: np.ndarray, radius: float = _FILL.telea_radius
+          ) -> np.ndarray:
     """``cv2.inpaint(..., INPAINT_TELEA)`` of one float channel, run on values rescaled to
     [0, 255]: OpenCV's float path assumes that range and overshoots badly on [0, 1] data.
 

@@ -72,17 +72,13 @@ import numpy as np
 from numba import njit
 from scipy import ndimage
 
-DEFAULT_DT = 0.5
-DEFAULT_TOLERANCE = 1e-3
-DEFAULT_MAX_ITERATIONS = 300
-DEFAULT_MIN_DECREASE = 1e-5
-#: Largest ``dt * max |grad u|`` allowed (:func:`stable_dt`).
+from relume.config import DEFAULTS
+
+#: The defaults of the blend: the configuration's ``level_sets`` section.
+_BLEND = DEFAULTS.level_sets
+#: Largest ``dt * max |grad u|`` allowed (:func:`stable_dt`): a property of the numerical
+#: scheme (measured, see :func:`stable_dt`), not a setting of the method.
 STABILITY_LIMIT = 0.5
-#: A shadow component "vanished" when its blended area is below this share of the mean of its
-#: two input areas (the area a plain morph would have).
-DEFAULT_SHRINK_LIMIT = 0.5
-#: Components whose mean input area is smaller than this (pixels) are not reported (noise).
-DEFAULT_MIN_COMPONENT_AREA = 8
 
 
 @dataclass
@@ -106,7 +102,7 @@ class BlendInfo:
     """
 
     iterations: int = 0
-    dt: float = DEFAULT_DT
+    dt: float = _BLEND.dt
     mean_difference: float = 0.0
     converged: bool = True
     stalled: bool = False
@@ -133,7 +129,7 @@ def _gradient_norm(a, r, c):  # pragma: no cover - numba
     return np.sqrt(gx * gx + gy * gy)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease):  # pragma: no cover
     """Explicit Euler steps of ``u_t = |grad u| (v - u)``, ``v_t = |grad v| (u - v)`` (central
     differences) until ``mean |u - v|`` over ``active`` pixels is below ``tolerance`` or stops
@@ -192,7 +188,7 @@ def max_gradient(a: np.ndarray) -> float:
     return float(np.sqrt(gx * gx + gy * gy).max()) if a.size else 0.0
 
 
-def stable_dt(u: np.ndarray, v: np.ndarray, dt: float = DEFAULT_DT,
+def stable_dt(u: np.ndarray, v: np.ndarray, dt: float = _BLEND.dt,
               limit: float = STABILITY_LIMIT) -> float:
     """``dt`` capped so that ``dt * max |grad| <= limit`` over both images.
 
@@ -206,9 +202,9 @@ def stable_dt(u: np.ndarray, v: np.ndarray, dt: float = DEFAULT_DT,
     return float(dt) if g <= 0 else float(min(dt, limit / g))
 
 
-def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = DEFAULT_DT,
-           tolerance: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
-           min_decrease: float = DEFAULT_MIN_DECREASE,
+def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = _BLEND.dt,
+           tolerance: float = _BLEND.tolerance, max_iterations: int = _BLEND.max_iterations,
+           min_decrease: float = _BLEND.min_decrease,
            active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Whitaker's coupled level-set evolution with central differences (paper section 5.2).
 
@@ -241,7 +237,7 @@ def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = DEFAULT_DT,
 # Blending of two shadow maps
 # --------------------------------------------------------------------------------------------
 
-def smooth_mask(mask: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+def smooth_mask(mask: np.ndarray, sigma: float = _BLEND.presmooth_sigma) -> np.ndarray:
     """Gaussian smoothing (kernel radius ``ceil(4 sigma)``, replicated border) of a bool mask,
     float32 in [0, 1]; ``sigma <= 0`` returns the mask as float32."""
     m = np.ascontiguousarray(mask, dtype=np.float32)
@@ -278,7 +274,7 @@ def _difference_box(lit_i: np.ndarray, lit_j: np.ndarray, margin: int):
 
 
 def shadow_components(shadow_i: np.ndarray, shadow_j: np.ndarray, shadow_blend: np.ndarray,
-                      min_area: int = DEFAULT_MIN_COMPONENT_AREA
+                      min_area: int = _BLEND.min_component_area
                       ) -> list[tuple[int, int, int]]:
     """Per 8-connected component of ``shadow_i | shadow_j`` (the union), the shadow areas
     ``(area_i, area_j, area_blend)`` inside it; components with a mean input area below
@@ -301,13 +297,14 @@ def _vanished(components, shrink_limit: float) -> list[tuple[int, int, int]]:
     return [(a, b, c) for a, b, c in components if c < shrink_limit * 0.5 * (a + b)]
 
 
-def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray, presmooth_sigma: float = 1.0,
-                      dt: float = DEFAULT_DT, tolerance: float = DEFAULT_TOLERANCE,
-                      max_iterations: int = DEFAULT_MAX_ITERATIONS,
-                      min_decrease: float = DEFAULT_MIN_DECREASE,
-                      shrink_limit: float = DEFAULT_SHRINK_LIMIT,
-                      min_component_area: int = DEFAULT_MIN_COMPONENT_AREA,
-                      keep_agreement: bool = True, return_info: bool = False):
+def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
+                      presmooth_sigma: float = _BLEND.presmooth_sigma, dt: float = _BLEND.dt,
+                      tolerance: float = _BLEND.tolerance,
+                      max_iterations: int = _BLEND.max_iterations,
+                      min_decrease: float = _BLEND.min_decrease,
+                      shrink_limit: float = _BLEND.shrink_limit,
+                      min_component_area: int = _BLEND.min_component_area,
+                      keep_agreement: bool = _BLEND.keep_agreement, return_info: bool = False):
     """The shadow map half way between two neighbouring light directions (paper section 5.2).
 
     Smooths both binary lit masks (``u(0) = G * S_i``, ``v(0) = G * S_j``), evolves them towards

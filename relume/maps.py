@@ -11,13 +11,15 @@ all):
   directions and names as attributes);
 - ``montage.png``: a few light directions side by side (image, highlight mask, D, H, shadow map);
 - ``rings.txt``: the share of pixels labelled shadow per elevation ring;
-- ``config.json``: the configuration used.
+- ``config.json``: the configuration used (without its ``execution`` section, which changes
+  nothing in the maps; :meth:`relume.config.Config.from_file` reads it back).
 
 ``STEM`` is the image name without extension, path separators replaced by ``__``.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -38,12 +40,10 @@ def write_segmentation(field: ReflectanceField, seg: Segmentation, outdir: str |
                        config=None, overwrite: bool = False, montage_lights: int = 4) -> Path:
     """Write every map of ``seg`` to ``outdir`` in the layout of the module docstring."""
     from relume.capture import atomic_directory
-    from relume.errors import CaptureError
     from relume.imageio import write_image
+    from relume.outputs import check_output
 
-    outdir = Path(outdir)
-    if outdir.exists() and not overwrite:
-        raise CaptureError("output already exists", outdir, fix="choose a new folder or pass --overwrite")
+    outdir = check_output(outdir, overwrite)
     with atomic_directory(outdir) as tmp:
         write_image(tmp / "reference.exr", seg.reference[..., None])
         for i, name in enumerate(field.names):
@@ -56,7 +56,8 @@ def write_segmentation(field: ReflectanceField, seg: Segmentation, outdir: str |
         rings = format_ring_report(shadow_share_per_ring(seg.lit, field.directions))
         (tmp / "rings.txt").write_text(rings + "\n")
         if config is not None:
-            (tmp / "config.json").write_text(config.to_json() + "\n")
+            (tmp / "config.json").write_text(
+                json.dumps(config.method_dict(), indent=2, sort_keys=True) + "\n")
         write_montage(tmp / "montage.png", field, seg, montage_lights)
     return outdir
 

@@ -19,6 +19,21 @@ exemplar-based ones, and OpenCV's ``xphoto`` inpainting offers no source masks o
 The hot loops are compiled with numba (``cache=True``); they run serially because the searches
 are sequential by nature (propagation reads the matches just found).
 
+Random numbers by position, not by order: every random draw is a pure function of the key
+``(seed, image, pass, iteration, y, x, draw)``, with ``(y, x)`` the pixel in the coordinates of
+the whole image (``origin`` + position in the target), ``pass`` the caller's count of calls on
+the same image (EM iteration, pyramid level, regularisation iteration), ``iteration`` 0 for
+the random initialisation and ``1 .. iterations`` for the search passes, and ``draw`` the
+index of the draw within that pixel's step. A pixel therefore draws the same numbers whether
+the image is searched whole, in tiles or crops, or in any number of workers (what propagation
+brings from the neighbours may still differ, as the neighbours searched together differ). The
+generator is hand-written (splitmix64's mixer, Steele, Lea and Flood, OOPSLA 2014, applied to
+a key rather than to a running state) because numpy's ``Generator`` and numba's
+``np.random`` are sequential streams and numba offers no counter-based generator. It lives in
+this file, not in a module of its own, because numba's cache does not notice changes to jitted
+functions imported from another file (numba issue #1833): the cached kernel would keep an old
+generator.
+
 Conventions
 -----------
 * Images are ``(H, W, C)`` float32, source stacks ``(S, Hs, Ws, C)``; all sources share one
@@ -77,6 +92,91 @@ class NNF:
     def matched(self) -> np.ndarray:
         """(H, W) bool: pixels that carry a match."""
         return self.index >= 0
+
+
+# --------------------------------------------------------------------------------------------
+# counter-based random numbers (module docstring, "Random numbers by position")
+# --------------------------------------------------------------------------------------------
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)    # splitmix64's increment, 2^64 / golden ratio (odd)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)      # splitmix64's finaliser constants
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_UINT64 = (1 << 64) - 1
+
+
+@njit(cache=True)
+def _mix64(z):  # pragma: no cover - numba
+    """splitmix64's finaliser: a bijection of uint64 in which every input bit flips each output
+    bit with probability about 1/2."""
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True)
+def _subkey(key, value):  # pragma: no cover - numba
+    """The key of sub-stream ``value`` of ``key`` (injective in ``value`` for a fixed key)."""
+    return _mix64(key ^ _mix64(np.uint64(value) + _GOLDEN))
+
+
+@njit(cache=True)
+def _stream_key(seed, image, pass_index):  # pragma: no cover - numba
+    """Key of one :func:`patchmatch` call: the run's seed, the image, the caller's pass."""
+    return _subkey(_subkey(_mix64(np.uint64(seed)), image), pass_index)
+
+
+@njit(cache=True)
+def _pixel_key(iteration_key, y, x):  # pragma: no cover - numba
+    """Key of pixel (y, x) (whole-image coordinates, 0 <= y, x < 2^32) in one iteration."""
+    return _mix64(iteration_key ^ ((np.uint64(y) << np.uint64(32)) | np.uint64(x)))
+
+
+@njit(cache=True)
+def _draw(pixel_key, draw):  # pragma: no cover - numba
+    """Draw number ``draw`` (>= 0) of a pixel: uniform uint64 (splitmix64 seeded with the key)."""
+    return _mix64(pixel_key + np.uint64(draw + 1) * _GOLDEN)
+
+
+@njit(cache=True)
+def _uniform_int(pixel_key, draw, low, high):  # pragma: no cover - numba
+    """Integer uniform in ``[low, high)`` (``high > low``) from draw ``draw`` of a pixel: the
+    high 32 bits scaled by the range (multiply-shift, bias below (high - low) / 2^32; ranges of
+    2^32 or more fall back to the remainder of all 64 bits)."""
+    n = np.uint64(high - low)
+    v = _draw(pixel_key, draw)
+    if n <= np.uint64(0xFFFFFFFF):
+        return low + np.int64(((v >> np.uint64(32)) * n) >> np.uint64(32))
+    return low + np.int64(v % n)
+
+
+def random_key(seed: int, image: int = 0, pass_index: int = 0, iteration: int = 0,
+               y: int = 0, x: int = 0) -> int:
+    """The key of one pixel's draws in one PatchMatch iteration (module docstring, "Random
+    numbers by position"); :func:`random_int` and the kernels draw from it.
+
+    Parameters
+    ----------
+    seed : the run's seed (any integer; taken modulo 2^64).
+    image : which image of the capture or of the synthesised set the search is for (>= 0).
+    pass_index : the caller's count of calls on that image (>= 0).
+    iteration : 0 for the random initialisation, k for the k-th search pass.
+    y, x : the pixel in whole-image coordinates (>= 0).
+
+    Returns
+    -------
+    the uint64 key, as a Python int.
+    """
+    stream = _stream_key(np.uint64(int(seed) & _UINT64), np.int64(image), np.int64(pass_index))
+    iteration_key = _subkey(np.uint64(stream), np.int64(iteration))
+    return int(_pixel_key(np.uint64(iteration_key), np.int64(y), np.int64(x)))
+
+
+def random_int(key: int, draw: int, low: int, high: int) -> int:
+    """Draw number ``draw`` of the pixel with ``key`` (:func:`random_key`) as an integer
+    uniform in ``[low, high)``, the numbers PatchMatch's initialisation and search use."""
+    if high <= low:
+        raise ValueError(f"empty range [{low}, {high})")
+    return int(_uniform_int(np.uint64(key), np.int64(draw), np.int64(low), np.int64(high)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,17 +274,19 @@ def _try(target, tweight, wsum, ty, tx, sources, s, sy, sx, r, scale_inv, loc_co
         lam[ty, tx] = l
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _patchmatch_kernel(target, tweight, wsum, tmask, sources, bad, candidates, r, iterations,
-                       scale_inv, loc_coef, search_radius, samples, seed, idx, ys, xs, dist,
-                       lam):  # pragma: no cover - numba
+                       scale_inv, loc_coef, search_radius, samples, stream, oy, ox, idx, ys, xs,
+                       dist, lam):  # pragma: no cover - numba
     """PatchMatch iterations in place on (idx, ys, xs, dist, lam); entries with idx < 0 or an
     disallowed centre are initialised at random among ``candidates`` (flat indices into the
-    (S, Hs, Ws) grid of centres whose full window is valid)."""
-    np.random.seed(seed)
+    (S, Hs, Ws) grid of centres whose full window is valid). The draws of target pixel
+    (ty, tx) are keyed by ``stream`` (:func:`_stream_key`), the iteration and its whole-image
+    position (oy + ty, ox + tx)."""
     height, width = tmask.shape
     n_src, hs, ws_ = bad.shape[0], bad.shape[1] - 1, bad.shape[2] - 1
     plane = hs * ws_
+    init_key = _subkey(stream, 0)
     for ty in range(height):
         for tx in range(width):
             if not tmask[ty, tx]:
@@ -193,7 +295,8 @@ def _patchmatch_kernel(target, tweight, wsum, tmask, sources, bad, candidates, r
             if s < 0 or s >= n_src or ys[ty, tx] < 0 or ys[ty, tx] >= hs or xs[ty, tx] < 0 \
                     or xs[ty, tx] >= ws_ or not _allowed(bad, s, ys[ty, tx], xs[ty, tx], ty,
                                                          tx, r, height, width):
-                flat = candidates[np.random.randint(candidates.size)]
+                key = _pixel_key(init_key, oy + ty, ox + tx)
+                flat = candidates[_uniform_int(key, 0, 0, candidates.size)]
                 s = flat // plane
                 idx[ty, tx] = s
                 ys[ty, tx] = (flat - s * plane) // ws_
@@ -203,6 +306,7 @@ def _patchmatch_kernel(target, tweight, wsum, tmask, sources, bad, candidates, r
             dist[ty, tx] = d
             lam[ty, tx] = l
     for it in range(iterations):
+        iteration_key = _subkey(stream, it + 1)
         step = 1 if it % 2 == 0 else -1
         y0 = 0 if step == 1 else height - 1
         x0 = 0 if step == 1 else width - 1
@@ -231,12 +335,19 @@ def _patchmatch_kernel(target, tweight, wsum, tmask, sources, bad, candidates, r
                              loc_coef, idx, ys, xs, dist, lam)
                 # random search: per radius `samples` tries in the current source and as many in
                 # a source drawn at random (matches can jump between the aligned sources)
+                key = _pixel_key(iteration_key, oy + ty, ox + tx)
+                draw = 0
                 w = search_radius
                 while w >= 1:
                     for k in range(2 * samples):
-                        s = idx[ty, tx] if k % 2 == 0 else np.random.randint(n_src)
-                        cy = ys[ty, tx] + np.random.randint(-w, w + 1)
-                        cx = xs[ty, tx] + np.random.randint(-w, w + 1)
+                        if k % 2 == 0:
+                            s = idx[ty, tx]
+                        else:
+                            s = _uniform_int(key, draw, 0, n_src)
+                            draw += 1
+                        cy = ys[ty, tx] + _uniform_int(key, draw, -w, w + 1)
+                        cx = xs[ty, tx] + _uniform_int(key, draw + 1, -w, w + 1)
+                        draw += 2
                         cy = min(max(cy, 0), hs - 1)
                         cx = min(max(cx, 0), ws_ - 1)
                         if _allowed(bad, s, cy, cx, ty, tx, r, height, width):
@@ -245,7 +356,7 @@ def _patchmatch_kernel(target, tweight, wsum, tmask, sources, bad, candidates, r
                     w //= 2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _brute_force_kernel(target, tweight, wsum, tmask, sources, bad, r, scale_inv, loc_coef,
                         idx, ys, xs, dist, lam):  # pragma: no cover - numba
     """Exact search over every allowed centre (first minimum in (s, y, x) order wins)."""
@@ -272,7 +383,7 @@ def _brute_force_kernel(target, tweight, wsum, tmask, sources, bad, r, scale_inv
                             lam[ty, tx] = l
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _vote_kernel(target, idx, ys, xs, lam, weights, sources, r, out_mask):  # pragma: no cover
     """Weighted sums of the matched source pixels over all windows covering each pixel."""
     height, width, channels = target.shape
@@ -337,7 +448,7 @@ def candidate_centres(source_valid: np.ndarray, radius: int) -> np.ndarray:
     return _source_tables(np.zeros(valid.shape + (1,), np.float32), valid, int(radius))[1]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _source_tables(sources, valid, r):  # pragma: no cover - numba
     """The integral image ``bad`` (S, Hs + 1, Ws + 1) of the source pixels that may not be
     copied (not ``valid`` or not finite in some channel), and ``ok`` (S, Hs, Ws): the centres
@@ -421,7 +532,8 @@ def patchmatch(target: np.ndarray, sources: np.ndarray, radius: int = 3, iterati
                target_mask: np.ndarray | None = None, target_weight: np.ndarray | None = None,
                source_valid: np.ndarray | None = None, locality: float = 0.0,
                scale_invariant: bool = False, search_radius: int | None = None, seed: int = 0,
-               init: NNF | None = None, samples: int = 1) -> NNF:
+               init: NNF | None = None, samples: int = 1, image: int = 0,
+               origin: tuple[int, int] = (0, 0), pass_index: int = 0) -> NNF:
     """Approximate nearest-neighbour field from target windows to source windows (PatchMatch,
     Barnes et al. 2009), the window lookup of paper sections 4.1 and 6.2.
 
@@ -441,11 +553,20 @@ def patchmatch(target: np.ndarray, sources: np.ndarray, radius: int = 3, iterati
     scale_invariant : match up to an intensity scale ``lam = <T, I>/<I, I>`` (paper sec. 6.2).
     search_radius : starting radius of the random search, halved down to 1.
         Default ``max(Hs, Ws)``.
-    seed : seed of the random initialisation and search; the result is deterministic for it.
+    seed : the run's seed. The random initialisation and search of a pixel draw from a
+        counter-based generator keyed by ``(seed, image, pass_index, iteration, y, x, draw)``
+        (module docstring), so the result is deterministic for the key and a pixel's draws do
+        not depend on how the image is split into calls.
     init : an NNF of the same target size to start from (e.g. the previous iteration's);
         entries that are not valid candidates are re-initialised at random.
     samples : random-search tries per radius, each in the current source and in a random one.
         Default 1.
+    image : which image of the capture (or of the synthesised set) the target belongs to, in
+        the key of the draws. Default 0.
+    origin : (row, column) of the target's top-left pixel in the whole image, so that a tile
+        or crop keys its pixels as the whole image does. Default (0, 0).
+    pass_index : the caller's count of calls on the same image (EM iteration, pyramid level),
+        so that every call draws fresh numbers. Default 0.
 
     Returns
     -------
@@ -468,9 +589,15 @@ def patchmatch(target: np.ndarray, sources: np.ndarray, radius: int = 3, iterati
         idx, ys, xs, dist, lam = _empty_nnf(height, width)
     if search_radius is None:
         search_radius = max(sources.shape[1], sources.shape[2])
+    oy, ox = (int(v) for v in origin)
+    if min(oy, ox, int(image), int(pass_index)) < 0:
+        raise ValueError(f"image, origin and pass_index must be >= 0, got image={image}, "
+                         f"origin={tuple(origin)}, pass_index={pass_index}")
+    stream = np.uint64(_stream_key(np.uint64(int(seed) & _UINT64), np.int64(image),
+                                   np.int64(pass_index)))
     _patchmatch_kernel(target, tweight, wsum, tmask, sources, bad, candidates, int(radius),
                        int(iterations), bool(scale_invariant), loc_coef, int(search_radius),
-                       int(samples), int(seed), idx, ys, xs, dist, lam)
+                       int(samples), stream, np.int64(oy), np.int64(ox), idx, ys, xs, dist, lam)
     return _finish(tmask, idx, ys, xs, dist, lam)
 
 

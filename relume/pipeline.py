@@ -15,9 +15,11 @@ and ``field.json`` beside them: every direction marked measured or synthesised, 
 the configuration and the hashes of the inputs. Timings go to the log only, so a rerun with the
 same inputs and seed gives byte-identical files.
 
-Resume (``resume=True``): the work folder ``.OUT.relume-work`` records the hash of the inputs
-and of the configuration; a resumed run reuses the finished stages and the synthesised images
-already written, and refuses when either hash differs.
+Resume (``resume=True``): the work folder ``.OUT.relume-work`` records the hash of the inputs,
+the hash of the configuration (all of it but its ``execution`` section, which never changes a
+byte) and :data:`METHOD_VERSION`; a resumed run reuses the finished stages and the synthesised
+images already written, and refuses when any of them differs, so a resumed field never mixes
+the results of two versions or two configurations.
 """
 
 from __future__ import annotations
@@ -36,11 +38,16 @@ import numpy as np
 from relume.config import Config
 from relume.errors import CaptureError
 from relume.field import ReflectanceField
-from relume.parallel import fork_map
+from relume.outputs import check_output, writing
+from relume.executor import Executor, SerialExecutor, open_executor
 
 STAGES = ("segmentation", "maps", "synthesis")
 FORMATS = {"exr": ".exr", "png16": ".png", "zarr": ".exr"}
-WORK_VERSION = 1
+#: Version of the method's results and of the work folder's layout. Bump it whenever a change
+#: of the code changes a result byte for the same inputs and configuration (or the work
+#: folder's files), so that ``--resume`` refuses a work folder of the old code.
+#: 2: counter-based random numbers (issue 10), the configuration in sections.
+METHOD_VERSION = 2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -71,9 +78,11 @@ def file_hashes(field: ReflectanceField) -> dict[str, str]:
     return out
 
 
-def config_hash(config: Config, levels: int, priors: bool, fmt: str) -> str:
-    """SHA-256 of every setting that changes the output."""
-    settings = {"config": config.to_dict(), "levels": levels, "priors": priors, "format": fmt}
+def config_hash(config: Config) -> str:
+    """SHA-256 of every setting that changes the output: the whole configuration but its
+    ``execution`` section (the backend, worker count and start method never change a byte),
+    and :data:`METHOD_VERSION`."""
+    settings = {"method_version": METHOD_VERSION, "config": config.method_dict()}
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
 
 
@@ -89,10 +98,17 @@ class WorkFolder:
         return cls(output.parent / f".{output.name}.relume-work")
 
     def open(self, inputs: str, settings: str, resume: bool) -> None:
-        """Start fresh, or (``resume``) continue a run of the same inputs and settings."""
+        """Start fresh, or (``resume``) continue a run of the same inputs and settings by the
+        same :data:`METHOD_VERSION`; anything else is a CaptureError naming the work folder."""
         state_file = self.path / "state.json"
         if resume and state_file.is_file():
-            state = json.loads(state_file.read_text())
+            state = self._read_state(state_file)
+            if state.get("method_version") != METHOD_VERSION:
+                raise CaptureError(
+                    f"cannot resume: the interrupted run was made by relume method version "
+                    f"{state.get('method_version', 'before 2')}, this is version "
+                    f"{METHOD_VERSION}, whose results differ", self.path,
+                    fix="rerun without --resume to start over (the work folder is replaced)")
             if state.get("inputs") != inputs:
                 raise CaptureError("cannot resume: the input capture changed since the interrupted "
                                    "run", self.path, fix="rerun without --resume to start over")
@@ -102,11 +118,27 @@ class WorkFolder:
                                                          "configuration of the first run")
             self.state = state
             return
-        if self.path.exists():
-            shutil.rmtree(self.path)
-        (self.path / "capture").mkdir(parents=True)
-        self.state = {"version": WORK_VERSION, "inputs": inputs, "settings": settings, "done": []}
+        with writing(self.path):
+            if self.path.exists():
+                shutil.rmtree(self.path)
+            (self.path / "capture").mkdir(parents=True)
+        self.state = {"method_version": METHOD_VERSION, "inputs": inputs, "settings": settings,
+                      "done": []}
         self.save()
+
+    def _read_state(self, state_file: Path) -> dict:
+        """The state of an interrupted run, or a CaptureError when it cannot be read."""
+        try:
+            state = json.loads(state_file.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise CaptureError(f"cannot resume: the state of the interrupted run cannot be read "
+                               f"({error})", state_file,
+                               fix="rerun without --resume to start over") from None
+        if not isinstance(state, dict) or not isinstance(state.get("done"), list):
+            raise CaptureError("cannot resume: the state of the interrupted run is not a relume "
+                               "work-folder state", state_file,
+                               fix="rerun without --resume to start over")
+        return state
 
     def save(self) -> None:
         from relume.imageio import atomic_path
@@ -160,43 +192,49 @@ class RunSummary:
 
 
 def upsample(field: ReflectanceField, output: str | Path, config: Config | None = None,
-             levels: int | None = None, priors: bool = True, fmt: str = "exr",
-             resume: bool = False, overwrite: bool = False, workers: int = 1,
+             resume: bool = False, overwrite: bool = False, workers: int | None = None,
              progress: bool = False, echo: Callable[[str], None] = lambda _: None,
-             stop_after: str | None = None) -> RunSummary:
+             stop_after: str | None = None, executor: Executor | None = None) -> RunSummary:
     """Upsample ``field`` and write the dense field to ``output`` (module docstring).
 
     Parameters
     ----------
     field : the measured capture.
     output : folder (RTI capture) or zarr store to create.
-    config : parameters of the method (the paper's defaults).
-    levels : subdivision rounds (default ``config.levels``).
-    priors : regularise with image-based priors (section 6.2).
-    fmt : ``exr`` (linear float), ``png16`` (sRGB 16-bit) or ``zarr``.
+    config : parameters of the method (the paper's defaults), among them ``levels`` (the
+        subdivision rounds), ``priors.enabled`` (regularise with image-based priors, section
+        6.2) and ``output.format`` (``exr`` linear float, ``png16`` sRGB 16-bit, or ``zarr``);
+        the CLI's ``--levels``, ``--no-priors`` and ``--format`` override them
+        (:meth:`relume.config.Config.with_overrides`).
     resume : continue an interrupted run of the same inputs and configuration.
-    overwrite : replace an existing ``output``.
-    workers : processes for hole filling, map upsampling and synthesis.
+    overwrite : replace an existing ``output`` (an empty folder is replaced without it).
+    workers : workers for hole filling, map upsampling and synthesis (overrides
+        ``config.execution.workers``).
+    executor : runs those tasks (:mod:`relume.executor`); default one made from
+        ``config.execution`` (and ``workers``) for this run.
     stop_after : stop after this stage (tests use it to simulate an interruption).
     """
     config = config or Config()
-    levels = config.levels if levels is None else int(levels)
+    with open_executor(executor, config.execution, workers) as executor:
+        return _upsample(field, output, config, resume, overwrite, executor, progress, echo,
+                         stop_after)
+
+
+def _upsample(field, output, config: Config, resume, overwrite, executor: Executor,
+              progress, echo, stop_after) -> RunSummary:
     output = Path(output)
-    if fmt not in FORMATS:
-        raise ValueError(f"unknown format {fmt!r}; use exr, png16 or zarr")
-    if output.exists() and not overwrite:
-        raise CaptureError("output already exists", output, fix="choose a new path or pass --overwrite")
+    check_output(output, overwrite)
     work = WorkFolder.for_output(output)
-    work.open(field_hash(field), config_hash(config, levels, priors, fmt), resume)
+    work.open(field_hash(field), config_hash(config), resume)
     summary = RunSummary(measured=field.n)
 
     seg = _stage(work, "segmentation", summary, echo,
-                 lambda: _segment(field, config, workers, progress, work),
+                 lambda: _segment(field, config, executor, progress, work),
                  lambda: _load_segmentation(work))
     if stop_after == "segmentation":
         return summary
     maps = _stage(work, "maps", summary, echo,
-                  lambda: _upsample_maps(field, seg, levels, config, workers, progress, work),
+                  lambda: _upsample_maps(field, seg, config, executor, progress, work),
                   lambda: _load_maps(work))
     summary.synthesised = len(maps.directions) - field.n
     summary.reports = len(maps.reports)
@@ -205,14 +243,14 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
     if stop_after == "maps":
         return summary
     start = time.perf_counter()
-    stats = synthesise_all(field, seg, maps, work.path / "capture", config, priors, fmt, workers,
-                           progress, stop_after)
+    stats = synthesise_all(field, seg, maps, work.path / "capture", config, executor, progress,
+                           stop_after)
     summary.seconds["synthesis"] = time.perf_counter() - start
     summary.extrapolated_share, summary.regularised_share = stats
     if stop_after == "synthesis-partial":
         return summary
     work.finish("synthesis")
-    _finalise(field, maps, work, output, config, levels, priors, fmt, overwrite)
+    _finalise(field, maps, work, output, config, overwrite)
     for line in summary.lines():
         echo(line)
     return summary
@@ -240,11 +278,11 @@ def _stage(work: WorkFolder, name: str, summary: RunSummary, echo, compute, load
     return result
 
 
-def _segment(field, config, workers, progress, work: WorkFolder):
+def _segment(field, config, executor, progress, work: WorkFolder):
     from relume.maps import save_maps
     from relume.segmentation import segment_field
 
-    seg = segment_field(field, config, workers=workers, progress=progress)
+    seg = segment_field(field, config, progress=progress, executor=executor)
     tmp = work.path / "segmentation.zarr.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     save_maps(field, seg, tmp)
@@ -259,33 +297,46 @@ def _load_segmentation(work: WorkFolder):
     return load_maps(work.path / "segmentation.zarr")[1]
 
 
-def _upsample_maps(field, seg, levels, config, workers, progress, work: WorkFolder):
+def _upsample_maps(field, seg, config, executor, progress, work: WorkFolder):
     from relume.upsampling import save_upsampled
 
-    maps = upsample_segmentation(field, seg, levels, config, workers, progress)
+    maps = upsample_segmentation(field, seg, config, executor, progress)
     save_upsampled(maps, work.path / "maps.npz")
     return maps
 
 
-def upsample_segmentation(field: ReflectanceField, seg, levels: int, config: Config,
-                          workers: int = 1, progress: bool = False):
+def upsample_segmentation(field: ReflectanceField, seg, config: Config,
+                          executor: Executor | None = None, progress: bool = False):
     """Paper section 5 on a segmented field: the flow-trust map of the highlight layers (when
-    ``config.highlight_flow_check``), ``levels`` rounds of map upsampling, then the trust in
-    sharp shadow maps for synthesis (when ``config.shadow_sharpness_check``)."""
+    ``config.flow.trust_check``), ``config.levels`` rounds of map upsampling, then the trust in
+    sharp shadow maps for synthesis (when ``config.synthesis.sharp_shadow_check``); their
+    tasks run on ``executor`` (serial when None)."""
     from relume.synthesis import measured_blurred_shadows, sharp_shadow_trust
     from relume.upsampling import highlight_flow_trust, upsample_maps
 
+    flow, synthesis, level_sets = config.flow, config.synthesis, config.level_sets.options()
     trust = None
-    if config.highlight_flow_check:
-        trust = highlight_flow_trust(field.directions, seg.diffuse, seg.highlight,
-                                     full_sphere=field.full_sphere, workers=workers)
-    maps = upsample_maps(field.directions, seg.lit, seg.highlight, levels=levels,
-                         full_sphere=field.full_sphere, workers=workers, progress=progress,
+    if flow.trust_check:
+        trust = highlight_flow_trust(
+            field.directions, seg.diffuse, seg.highlight, full_sphere=field.full_sphere,
+            flow_params=flow, sigma=flow.trust_sigma, sharpness=flow.trust_sharpness,
+            margin=flow.trust_margin, evidence=flow.trust_evidence,
+            min_opposition=flow.trust_min_opposition, t_range=flow.trust_t_range,
+            executor=executor)
+    maps = upsample_maps(field.directions, seg.lit, seg.highlight, levels=config.levels,
+                         full_sphere=field.full_sphere, flow_params=flow,
+                         levelset_params=level_sets, executor=executor, progress=progress,
                          flow_trust=trust)
-    if config.shadow_sharpness_check:
-        sbar = measured_blurred_shadows(maps, config.shadow_blur_neighbours)
-        maps.shadow_trust = sharp_shadow_trust(field.directions, seg.lit, seg.diffuse, sbar,
-                                               full_sphere=field.full_sphere, workers=workers)
+    if synthesis.sharp_shadow_check:
+        sbar = measured_blurred_shadows(maps, synthesis.shadow_blur_neighbours)
+        maps.shadow_trust = sharp_shadow_trust(
+            field.directions, seg.lit, seg.diffuse, sbar, full_sphere=field.full_sphere,
+            sigma=synthesis.sharp_trust_sigma, sharpness=synthesis.sharp_trust_sharpness,
+            margin=synthesis.sharp_trust_margin, evidence=synthesis.sharp_trust_evidence,
+            t_range=synthesis.sharp_trust_t_range,
+            min_opposition=synthesis.sharp_trust_min_opposition,
+            reconstruct_options=synthesis.fit_options(), levelset_options=level_sets,
+            executor=executor)
     return maps
 
 
@@ -312,32 +363,31 @@ def output_names(field: ReflectanceField, count: int, suffix: str) -> list[str]:
     return measured_names(field.names, suffix) + synthesised_names(count, suffix)
 
 
-_SYNTH: dict = {}
-
-
-def _synthesise_task(index: int):
-    """Synthesise direction ``index`` of the maps and write it (worker process)."""
+def _synthesise_task(index: int, inputs: dict):
+    """Synthesise direction ``index`` of the maps and write it (a task of the executor)."""
     from relume.imageio import write_image
 
-    s = _SYNTH
-    path = s["folder"] / s["names"][index]
-    image, share = _synthesise_in_memory(index)
-    write_image(path, image, encoding=s["encoding"])
+    path = inputs["folder"] / inputs["names"][index]
+    image, share = _synthesise_in_memory(index, inputs)
+    write_image(path, image, encoding=inputs["encoding"])
     return share
 
 
-def synthesise_all(field, seg, maps, folder: Path, config: Config, priors: bool, fmt: str,
-                   workers: int, progress: bool, stop_after: str | None = None) -> tuple[float, float]:
-    """Write every image of the dense field into ``folder`` that is not there yet: measured
-    images as they are, synthesised ones by :func:`relume.synthesis.synthesise`. Returns the
-    mean shares of extrapolated and regularised pixels of the images synthesised now."""
+def synthesise_all(field, seg, maps, folder: Path, config: Config,
+                   executor: Executor | None = None, progress: bool = False,
+                   stop_after: str | None = None) -> tuple[float, float]:
+    """Write every image of the dense field into ``folder`` that is not there yet, in
+    ``config.output.format``: measured images as they are, synthesised ones by
+    :func:`relume.synthesis.synthesise` (with priors when ``config.priors.enabled``), as the
+    tasks of ``executor`` (serial when None). Returns the mean shares of extrapolated and
+    regularised pixels of the images synthesised now."""
     from tqdm import tqdm
 
     from relume.imageio import write_image
     from relume.synthesis import measured_blurred_shadows
 
-    suffix = FORMATS[fmt]
-    encoding = "srgb" if fmt == "png16" else "linear"
+    suffix = FORMATS[config.output.format]
+    encoding = _encoding(config)
     names = output_names(field, len(maps.directions) - field.n, suffix)
     for i in range(field.n):
         if not (folder / names[i]).is_file():
@@ -347,19 +397,18 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config, priors: bool,
         todo = todo[: len(todo) // 2]
     if not todo:
         return 0.0, 0.0
-    _SYNTH.update(folder=folder, names=names, maps=maps, diffuse=seg.diffuse, priors=priors,
-                  config=config, encoding=encoding,
-                  sbar=measured_blurred_shadows(maps, config.shadow_blur_neighbours))
+    inputs = dict(folder=folder, names=names, maps=maps, diffuse=seg.diffuse, config=config,
+                  encoding=encoding,
+                  sbar=measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours))
     bar = tqdm(total=len(todo), desc="synthesis", unit="img", leave=False,
                disable=None if progress else True)
     shares = []
     try:
-        for share in fork_map(_synthesise_task, todo, workers):
+        for share in (executor or SerialExecutor()).map(_synthesise_task, todo, inputs):
             shares.append(share)
             bar.update()
     finally:
         bar.close()
-        _SYNTH.clear()
     shares = np.asarray(shares)
     return float(shares[:, 0].mean()), float(shares[:, 1].mean())
 
@@ -368,9 +417,16 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config, priors: bool,
 # The output capture
 # ---------------------------------------------------------------------------------------------
 
-def field_description(field, maps, config: Config, levels: int, priors: bool, fmt: str,
-                      names: list[str]) -> dict:
-    """The content of ``field.json``: every direction, measured or synthesised, and how."""
+def _encoding(config: Config) -> str:
+    """How the output's images are encoded: 16-bit PNGs hold sRGB, everything else linear."""
+    return "srgb" if config.output.format == "png16" else "linear"
+
+
+def field_description(field, maps, config: Config, names: list[str]) -> dict:
+    """The content of ``field.json``: every direction, measured or synthesised, and how. The
+    configuration is written once (``levels``, ``priors.enabled`` and ``output.format`` are in
+    it), without its ``execution`` section, so that reruns with any worker count give the same
+    bytes."""
     lights = []
     for k, name in enumerate(names):
         entry = {"name": name, "direction": [float(v) for v in maps.directions[k]],
@@ -379,11 +435,10 @@ def field_description(field, maps, config: Config, levels: int, priors: bool, fm
             entry["parents"] = [int(v) for v in maps.parents[k]]
         lights.append(entry)
     return {
-        "format": "relume-upsampled-field", "version": 1,
-        "encoding": "srgb" if fmt == "png16" else "linear",
-        "levels": levels, "priors": priors,
+        "format": "relume-upsampled-field", "version": 2, "method_version": METHOD_VERSION,
+        "encoding": _encoding(config),
         "counts": {"measured": field.n, "synthesised": len(names) - field.n},
-        "config": config.to_dict(),
+        "config": config.method_dict(),
         "input": {"source": str(field.metadata.get("source", "")), "hash": field_hash(field),
                   "files": file_hashes(field)},
         "highlight_flow_trust": _mean_or_none(maps.flow_trust, 6),
@@ -394,18 +449,18 @@ def field_description(field, maps, config: Config, levels: int, priors: bool, fm
     }
 
 
-def _finalise(field, maps, work: WorkFolder, output: Path, config, levels, priors, fmt, overwrite):
+def _finalise(field, maps, work: WorkFolder, output: Path, config: Config, overwrite):
     from relume.capture import replace_directory, write_lp
 
     folder = work.path / "capture"
-    names = output_names(field, len(maps.directions) - field.n, FORMATS[fmt])
-    description = field_description(field, maps, config, levels, priors, fmt, names)
+    names = output_names(field, len(maps.directions) - field.n, FORMATS[config.output.format])
+    description = field_description(field, maps, config, names)
     write_lp(folder / "dirs.lp", names, maps.directions)
     (folder / "field.json").write_text(json.dumps(description, indent=1, sort_keys=True) + "\n")
     (folder / "relume.json").write_text(json.dumps(
         {"encoding": description["encoding"], "metadata": {"upsampled": True}}, indent=2,
         sort_keys=True) + "\n")
-    if fmt == "zarr":
+    if config.output.format == "zarr":
         _exr_folder_to_zarr(folder, output, overwrite)
     else:
         replace_directory(folder, output)
@@ -440,15 +495,20 @@ def _exr_folder_to_zarr(folder: Path, output: Path, overwrite: bool) -> None:
 # The bench's superres method: only the dense directions the test lights need
 # ---------------------------------------------------------------------------------------------
 
-def predict_superres(train: ReflectanceField, directions: np.ndarray, priors: bool = True,
-                     config: Config | None = None, workers: int | None = None):
-    """Predict images at ``directions`` from the upsampled field of ``train`` (issue: superres).
+def predict_superres(train: ReflectanceField, directions: np.ndarray,
+                     config: Config | None = None, workers: int | None = None,
+                     executor: Executor | None = None):
+    """Predict images at ``directions`` from the upsampled field of ``train`` (issue: superres),
+    with image-based priors when ``config.priors.enabled``.
 
     Segments ``train``, upsamples its maps, then synthesises only the dense directions that the
     queries need (the corners of the dense triangles containing them) and blends them
     barycentrically on the dense triangulation, exactly as relighting the full upsampled field
     with ``linear`` would (each synthesised image depends only on its own index, so the
     images are those of a full run).
+
+    ``workers`` overrides ``config.execution.workers``; ``executor`` runs the tasks
+    (:mod:`relume.executor`; default one made from ``config.execution`` for this call).
 
     Returns ``(images (q, H, W, C), info)`` with the shares of pixels extrapolated and
     regularised over the synthesised images used.
@@ -457,18 +517,15 @@ def predict_superres(train: ReflectanceField, directions: np.ndarray, priors: bo
     from relume.synthesis import measured_blurred_shadows
 
     config = config or Config()
-    workers = workers or os.cpu_count() or 1
-    seg, maps = _prepared(train, config, workers)
-    corners, weights = barycentric_weights(triangulate(maps.directions, train.full_sphere),
-                                           np.asarray(directions, dtype=np.float64))
-    needed = sorted(set(int(k) for k in corners[weights > 1e-6].ravel()))
-    synthesised = [k for k in needed if k >= train.n]
-    _SYNTH.update(maps=maps, diffuse=seg.diffuse, priors=priors, config=config,
-                  sbar=measured_blurred_shadows(maps, config.shadow_blur_neighbours))
-    try:
-        results = list(fork_map(_synthesise_in_memory, synthesised, workers))
-    finally:
-        _SYNTH.clear()
+    with open_executor(executor, config.execution, workers) as executor:
+        seg, maps = _prepared(train, config, executor)
+        corners, weights = barycentric_weights(triangulate(maps.directions, train.full_sphere),
+                                               np.asarray(directions, dtype=np.float64))
+        needed = sorted(set(int(k) for k in corners[weights > 1e-6].ravel()))
+        synthesised = [k for k in needed if k >= train.n]
+        inputs = dict(maps=maps, diffuse=seg.diffuse, config=config,
+                      sbar=measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours))
+        results = list(executor.map(_synthesise_in_memory, synthesised, inputs))
     images = {k: image for k, (image, _) in zip(synthesised, results)}
     images.update({k: train.images[k] for k in needed if k < train.n})
     out = np.zeros((len(directions),) + train.shape, dtype=np.float32)
@@ -489,24 +546,27 @@ def predict_superres(train: ReflectanceField, directions: np.ndarray, priors: bo
 _PREPARED: dict = {}
 
 
-def _prepared(train: ReflectanceField, config: Config, workers: int):
+def _prepared(train: ReflectanceField, config: Config, executor: Executor):
     """Segmentation and upsampled maps of ``train``, kept for the next call with the same
-    field and configuration (the bench runs superres and superres-nopriors on one field)."""
+    field and the same configuration up to its ``priors``, ``output`` and ``execution``
+    sections, which the maps do not depend on (the bench runs superres and superres-nopriors
+    on one field)."""
     from relume.segmentation import segment_field
 
-    key = (field_hash(train), config.to_json())
+    settings = {k: v for k, v in config.method_dict().items() if k not in ("priors", "output")}
+    key = (field_hash(train), json.dumps(settings, sort_keys=True))
     if _PREPARED.get("key") != key:
         _PREPARED.clear()
-        seg = segment_field(train, config, workers=workers)
-        maps = upsample_segmentation(train, seg, config.levels, config, workers)
+        seg = segment_field(train, config, executor=executor)
+        maps = upsample_segmentation(train, seg, config, executor)
         _PREPARED.update(key=key, value=(seg, maps))
     return _PREPARED["value"]
 
 
-def _synthesise_in_memory(index: int):
+def _synthesise_in_memory(index: int, inputs: dict):
+    """Synthesise direction ``index`` of the maps (a task of the executor)."""
     from relume.synthesis import synthesise
 
-    s = _SYNTH
-    image, stats = synthesise(index, s["maps"], s["diffuse"], s["sbar"], priors=s["priors"],
-                              config=s["config"])
+    s = inputs
+    image, stats = synthesise(index, s["maps"], s["diffuse"], s["sbar"], config=s["config"])
     return image, (stats.extrapolated_share, stats.regularised_share)

@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 
 from relume import sphere
 from relume.color import srgb_decode_extended, srgb_encode_extended
-from relume.errors import ModelError
+from relume.errors import ModelError, OptionError
 from relume.field import ReflectanceField
 
 __all__ = [
@@ -541,16 +541,16 @@ def fit(field: ReflectanceField, method: str = "linear", **params) -> Relighting
 
     Raises
     ------
-    ValueError
-        Unknown method.
+    OptionError
+        Unknown method (a ValueError).
     ModelError
         The model cannot represent this capture (PTM/HSH on a full sphere, too few lights).
     """
     try:
         make = MODELS[method]
     except KeyError:
-        raise ValueError(f"unknown relighting method {method!r}; known: "
-                         f"{', '.join(MODELS)}") from None
+        raise OptionError(f"--method {method!r}: unknown relighting method; known: "
+                          f"{', '.join(MODELS)} (e.g. --method linear)") from None
     return make(field, **params)
 
 

@@ -22,12 +22,14 @@ import numpy as np
 from numba import njit, prange
 
 from relume.color import luminance
+from relume.config import DEFAULTS
 from relume.sphere import angle_between, neighbours, triangulate
 
-REFERENCE_QUANTILE = 0.9   # the paper's P_230 of 256 images
+#: The defaults of the sections of the configuration this module implements.
+_SEG, _FILL, _SHADOWS = DEFAULTS.segmentation, DEFAULTS.hole_filling, DEFAULTS.shadows
 
 
-def reference_image(images: np.ndarray, quantile: float = REFERENCE_QUANTILE,
+def reference_image(images: np.ndarray, quantile: float = _SEG.reference_quantile,
                     rows_per_chunk: int = 64) -> np.ndarray:
     """The reference image ``P`` of paper section 4: per pixel, the luminance at rank
     ``round(quantile * (n - 1))`` of its sorted luminances over all lights (METHOD.md).
@@ -59,16 +61,6 @@ def reference_image(images: np.ndarray, quantile: float = REFERENCE_QUANTILE,
 # Highlights (paper section 4.1)
 # --------------------------------------------------------------------------------------------
 
-#: Absolute floor under ``P`` in the highlight test (linear). With ``f_highlight = 3`` a pixel
-#: must reach at least 0.03 linear (about 49/255 in sRGB) to be a highlight, well above the JPEG
-#: noise and black level of a dark background, masked pixels (0) and deep attached shadow,
-#: where ``P`` is ~0 and the purely relative test would flag every speck of noise; a real
-#: highlight on a dark material (``P`` ~ 0.005) still passes, since highlights are far brighter.
-HIGHLIGHT_P_FLOOR = 0.01
-#: Linear value at or above which a channel counts as sensor-saturated (8-bit 255 -> 1.0).
-SATURATION = 0.999
-
-
 def _box_dilate(mask: np.ndarray, size: int) -> np.ndarray:
     """Dilate a (H, W) bool mask with a ``size`` x ``size`` box (cv2; size <= 1: no-op)."""
     if size <= 1:
@@ -87,9 +79,12 @@ def _drop_large_components(mask: np.ndarray, largest: float) -> np.ndarray:
 
 
 def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
-                    f_highlight: float = 3.0, p_floor: float = HIGHLIGHT_P_FLOOR,
-                    dilation: int = 5, saturation: float | None = SATURATION,
-                    max_area: float | None = 0.05, warn_fraction: float = 0.2) -> np.ndarray:
+                    f_highlight: float = _SEG.f_highlight,
+                    p_floor: float = _SEG.highlight_p_floor,
+                    dilation: int = _SEG.highlight_dilation,
+                    saturation: float | None = _SEG.saturation,
+                    max_area: float | None = _SEG.max_highlight_area,
+                    warn_fraction: float = 0.2) -> np.ndarray:
     """Highlight masks ``M_high`` of paper section 4.1 (METHOD.md, "Segmentation").
 
     A pixel of image ``i`` is a highlight when ``lum(R[i]) > f_highlight * max(P, p_floor)``, or
@@ -112,7 +107,7 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
     reference : (H, W) reference luminance ``P`` (:func:`reference_image`); None computes it.
     f_highlight : threshold factor over ``P`` (paper: 2 or 4; METHOD.md picks 3).
     p_floor : absolute floor under ``P`` (linear), so black backgrounds and masked pixels never
-        become highlights (see :data:`HIGHLIGHT_P_FLOOR`).
+        become highlights (see ``segmentation.highlight_p_floor`` in :mod:`relume.config`).
     dilation : box size of the dilation (paper: 3x3 or 5x5; default 5).
     saturation : linear value at or above which a channel counts as saturated; pixels with all
         channels saturated are highlights. None disables the test (HDR inputs, whose values
@@ -172,8 +167,9 @@ class LightGraph:
         return len(self.indptr) - 1
 
 
-def light_graph(directions: np.ndarray, f_lit: float = 0.75, spacing_deg: float = 10.0,
-                full_sphere: bool = False, cosine_prior: bool = True) -> LightGraph:
+def light_graph(directions: np.ndarray, f_lit: float = _SHADOWS.f_lit,
+                spacing_deg: float = _SHADOWS.f_lit_spacing_deg, full_sphere: bool = False,
+                cosine_prior: bool = _SHADOWS.cosine_prior) -> LightGraph:
     """The graph of neighbouring light directions (the triangulation's edges; METHOD.md) with the
     region-growing factor ``f_lit ** (angle / spacing_deg)`` on every edge (paper section 4.2).
 
@@ -207,7 +203,8 @@ def light_graph(directions: np.ndarray, f_lit: float = 0.75, spacing_deg: float 
     return LightGraph(indptr, indices, factors.astype(np.float32))
 
 
-def smoothed_luminance(images: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+def smoothed_luminance(images: np.ndarray, sigma: float = _SHADOWS.presmooth_sigma
+                       ) -> np.ndarray:
     """``L = lum(D)`` with each image pre-smoothed by a Gaussian of ``sigma`` px (paper 4.2:
     "a prefiltered version" against camera noise). Accepts (n, H, W, C) images or (n, H, W)
     luminances; returns (n, H, W) float32."""
@@ -220,13 +217,7 @@ def smoothed_luminance(images: np.ndarray, sigma: float = 1.0) -> np.ndarray:
     return out
 
 
-LIT_LEVEL_QUANTILE = 0.75
-"""Rank quantile of the per-pixel lit level of :func:`level_seeds`."""
-LIT_LEVEL_FACTOR = 0.75
-"""Share of the lit level above which a light is a lit seed (:func:`level_seeds`)."""
-
-
-def shadow_seeds(lum: np.ndarray, quantile: float = REFERENCE_QUANTILE,
+def shadow_seeds(lum: np.ndarray, quantile: float = _SEG.reference_quantile,
                  rows_per_chunk: int = 64) -> np.ndarray:
     """Seeds of the lit regions (METHOD.md): ``S[i] = L[i] >= P_D``, with ``P_D`` the rank
     quantile of ``L`` per pixel, plus each pixel's brightest direction.
@@ -252,8 +243,8 @@ def shadow_seeds(lum: np.ndarray, quantile: float = REFERENCE_QUANTILE,
     return seeds
 
 
-def level_seeds(lum: np.ndarray, quantile: float = LIT_LEVEL_QUANTILE,
-                factor: float = LIT_LEVEL_FACTOR, elevation_scale: np.ndarray | None = None,
+def level_seeds(lum: np.ndarray, quantile: float = _SHADOWS.level_quantile,
+                factor: float = _SHADOWS.level_factor, elevation_scale: np.ndarray | None = None,
                 rows_per_chunk: int = 64) -> np.ndarray:
     """Lit seeds from the pixel's typical lit level (our addition to METHOD.md's seeds).
 
@@ -360,12 +351,13 @@ def grow_lit(seeds: np.ndarray, lum: np.ndarray, graph: LightGraph,
     return out.reshape(seeds.shape)
 
 
-def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = 0.75,
-                spacing_deg: float = 10.0, quantile: float = REFERENCE_QUANTILE,
-                presmooth_sigma: float = 1.0, full_sphere: bool = False,
-                initial: np.ndarray | None = None, cosine_prior: bool = True,
-                level_quantile: float = LIT_LEVEL_QUANTILE,
-                level_factor: float | None = LIT_LEVEL_FACTOR) -> np.ndarray:
+def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = _SHADOWS.f_lit,
+                spacing_deg: float = _SHADOWS.f_lit_spacing_deg,
+                quantile: float = _SEG.reference_quantile,
+                presmooth_sigma: float = _SHADOWS.presmooth_sigma, full_sphere: bool = False,
+                initial: np.ndarray | None = None, cosine_prior: bool = _SHADOWS.cosine_prior,
+                level_quantile: float = _SHADOWS.level_quantile,
+                level_factor: float | None = _SHADOWS.level_factor) -> np.ndarray:
     """Binary shadow maps ``S_i`` of paper section 4.2 (METHOD.md, "Segmentation").
 
     Per pixel, region growing of the lit regions over the graph of neighbouring light
@@ -493,8 +485,9 @@ class Segmentation:
     lit: np.ndarray
 
 
-def exemplar_neighbours(directions: np.ndarray, masks: np.ndarray, most: int = 6,
-                        candidates: int = 12) -> list[np.ndarray]:
+def exemplar_neighbours(directions: np.ndarray, masks: np.ndarray,
+                        most: int = _FILL.exemplar_images,
+                        candidates: int = _FILL.exemplar_candidates) -> list[np.ndarray]:
     """For every light, the directions whose images lend exemplars to its hole filling (paper
     4.1: "the images for neighbouring light configurations", their highlights removed).
 
@@ -523,18 +516,21 @@ def exemplar_neighbours(directions: np.ndarray, masks: np.ndarray, most: int = 6
 
 
 def separate_highlight(images: np.ndarray, masks: np.ndarray, index: int, exemplars: np.ndarray,
-                       radius: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                       fill_options: dict | None = None, seed: int = 0
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """``D[i]`` and ``H[i]`` of one image (paper 4.1): the masked pixels are hole-filled from the
     image itself and from the images ``exemplars`` (their own highlight pixels excluded),
     clamped to ``D[i] <= R[i]``, and ``H[i] = R[i] - D[i]`` inside the mask, so that
-    ``D[i] + H[i] = R[i]`` exactly."""
+    ``D[i] + H[i] = R[i]`` exactly. ``fill_options``: keyword arguments of
+    :func:`relume.inpaint.fill_holes` (default the configuration's ``hole_filling``)."""
     from relume.inpaint import fill_holes
 
     image, hole = np.asarray(images[index], dtype=np.float32), masks[index]
     if not hole.any():
         return image.copy(), np.zeros_like(image)
     filled = fill_holes(image, hole, exemplars=np.asarray(images[exemplars], dtype=np.float32),
-                        exemplar_valid=~masks[exemplars], radius=radius, seed=seed)
+                        exemplar_valid=~masks[exemplars], seed=seed, image_index=int(index),
+                        **(_FILL.fill_options() if fill_options is None else fill_options))
     # A highlight only adds light, so the highlight-free image is never brighter than the
     # photograph. Clamping keeps R = D + H exact: an invented patch that is brighter than R
     # would otherwise survive in D (and in every interpolation of D) with H clipped to zero.
@@ -543,48 +539,44 @@ def separate_highlight(images: np.ndarray, masks: np.ndarray, index: int, exempl
     return diffuse, highlight
 
 
-_WORKER: dict = {}
-
-
-def _init_worker(images, masks, radius):  # pragma: no cover - runs in worker processes
-    _WORKER.update(images=images, masks=masks, radius=radius)
-
-
-def _separate_in_worker(task):  # pragma: no cover - runs in worker processes
+def _separate_task(task: tuple, inputs: dict) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`separate_highlight` of one image (a task of the executor)."""
     index, exemplars, seed = task
-    return index, separate_highlight(_WORKER["images"], _WORKER["masks"], index, exemplars,
-                                     _WORKER["radius"], seed)
+    return separate_highlight(inputs["images"], inputs["masks"], index, exemplars,
+                              inputs["fill_options"], seed)
 
 
 def separate_highlights(images: np.ndarray, masks: np.ndarray, directions: np.ndarray,
-                        full_sphere: bool = False, radius: int = 3, seed: int = 0,
-                        workers: int = 1, progress: bool = False
+                        full_sphere: bool = False, fill_options: dict | None = None,
+                        seed: int = 0, executor=None, progress: bool = False,
+                        exemplar_images: int = _FILL.exemplar_images,
+                        exemplar_candidates: int = _FILL.exemplar_candidates
                         ) -> tuple[np.ndarray, np.ndarray]:
-    """``D`` and ``H`` of every image (paper 4.1), image by image, in ``workers`` processes.
+    """``D`` and ``H`` of every image (paper 4.1), image by image, as the tasks of
+    ``executor`` (:mod:`relume.executor`; serial when None).
 
-    Image ``i`` uses the seed ``seed + i``, so the result does not depend on ``workers``.
+    Image ``i``'s hole filling draws numbers keyed by ``seed``, ``i`` and the pixel
+    (:func:`relume.inpaint.fill_holes`), so the result does not depend on the executor.
+    ``fill_options`` are keyword arguments of :func:`relume.inpaint.fill_holes` (default the
+    configuration's ``hole_filling``); ``exemplar_images`` and ``exemplar_candidates`` those of
+    :func:`exemplar_neighbours`.
     """
     diffuse = np.empty(images.shape, dtype=np.float32)
     highlight = np.empty(images.shape, dtype=np.float32)
-    tasks = [(i, nbrs, seed + i) for i, nbrs in
-             enumerate(exemplar_neighbours(directions, masks))]
+    tasks = [(i, nbrs, seed) for i, nbrs in
+             enumerate(exemplar_neighbours(directions, masks, exemplar_images,
+                                           exemplar_candidates))]
+    from relume.executor import SerialExecutor
+
+    inputs = dict(images=images, masks=masks, fill_options=fill_options)
     bar = _progress_bar(len(tasks), progress, "highlight separation")
-    if workers <= 1:
-        results = ((i, separate_highlight(images, masks, i, nbrs, radius, s)) for i, nbrs, s in tasks)
-        for i, (d, h) in results:
+    try:
+        results = (executor or SerialExecutor()).map(_separate_task, tasks, inputs, chunksize=4)
+        for (i, _, _), (d, h) in zip(tasks, results):
             diffuse[i], highlight[i] = d, h
             bar.update()
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        context = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                                 initargs=(images, masks, radius)) as pool:
-            for i, (d, h) in pool.map(_separate_in_worker, tasks, chunksize=4):
-                diffuse[i], highlight[i] = d, h
-                bar.update()
-    bar.close()
+    finally:
+        bar.close()
     return diffuse, highlight
 
 
@@ -594,7 +586,8 @@ def _progress_bar(total: int, enabled: bool, label: str):
     return tqdm(total=total, desc=label, unit="img", leave=False, disable=None if enabled else True)
 
 
-def segment_field(field, config=None, workers: int = 1, progress: bool = False) -> Segmentation:
+def segment_field(field, config=None, workers: int | None = None, progress: bool = False,
+                  executor=None) -> Segmentation:
     """Segment a reflectance field (paper section 4, METHOD.md "Segmentation").
 
     ``P`` (rank quantile), highlight masks (``f_highlight`` over ``max(P, p_floor)``, dilated),
@@ -604,23 +597,31 @@ def segment_field(field, config=None, workers: int = 1, progress: bool = False) 
     Parameters
     ----------
     field : ReflectanceField
-    config : relume.config.Config, optional (the paper's defaults)
-    workers : processes for the hole filling
+    config : relume.config.Config, optional (the paper's defaults): its ``segmentation``,
+        ``hole_filling`` and ``shadows`` sections and ``seed``.
+    workers : workers for the hole filling (overrides ``config.execution.workers``)
     progress : show progress bars
+    executor : runs the hole filling (:mod:`relume.executor`); default one made from
+        ``config.execution`` (and ``workers``) for this call
     """
-    from relume.config import Config
+    from relume.executor import open_executor
 
-    config = config or Config()
-    reference = reference_image(field.images, config.reference_quantile)
-    masks = highlight_masks(field.images, reference, f_highlight=config.f_highlight,
-                            dilation=config.highlight_dilation,
-                            max_area=config.max_highlight_area)
-    diffuse, highlight = separate_highlights(field.images, masks, field.directions,
-                                             field.full_sphere, seed=config.seed,
-                                             workers=workers, progress=progress)
-    lit = shadow_maps(diffuse, field.directions, f_lit=config.f_lit,
-                      spacing_deg=config.f_lit_spacing_deg, quantile=config.reference_quantile,
-                      full_sphere=field.full_sphere, cosine_prior=config.shadow_cosine_prior,
-                      level_quantile=config.shadow_level_quantile,
-                      level_factor=config.shadow_level_factor)
+    config = config or DEFAULTS
+    seg, fill, shadows = config.segmentation, config.hole_filling, config.shadows
+    reference = reference_image(field.images, seg.reference_quantile)
+    masks = highlight_masks(field.images, reference, f_highlight=seg.f_highlight,
+                            p_floor=seg.highlight_p_floor, dilation=seg.highlight_dilation,
+                            saturation=seg.saturation, max_area=seg.max_highlight_area)
+    with open_executor(executor, config.execution, workers) as executor:
+        diffuse, highlight = separate_highlights(field.images, masks, field.directions,
+                                                 field.full_sphere, fill.fill_options(),
+                                                 seed=config.seed, executor=executor,
+                                                 progress=progress,
+                                                 exemplar_images=fill.exemplar_images,
+                                                 exemplar_candidates=fill.exemplar_candidates)
+    lit = shadow_maps(diffuse, field.directions, f_lit=shadows.f_lit,
+                      spacing_deg=shadows.f_lit_spacing_deg, quantile=seg.reference_quantile,
+                      presmooth_sigma=shadows.presmooth_sigma, full_sphere=field.full_sphere,
+                      cosine_prior=shadows.cosine_prior, level_quantile=shadows.level_quantile,
+                      level_factor=shadows.level_factor)
     return Segmentation(reference, masks, diffuse, highlight, lit)

@@ -26,6 +26,8 @@ import numpy as np
 import scipy.sparse
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from relume.errors import CaptureError
+
 __all__ = [
     "Triangulation",
     "angle_between",
@@ -197,16 +199,21 @@ class Triangulation:
         return cKDTree(normalize(self.vertices[self.triangles].mean(axis=1)))
 
 
+_MORE_LIGHTS = "the lights must surround the object: add lights at other azimuths and elevations"
+
+
 def _check_directions(directions: np.ndarray) -> np.ndarray:
     d = np.asarray(directions, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != 3:
         raise ValueError(f"directions must have shape (n, 3), got {d.shape}")
     if len(d) < 3:
-        raise ValueError(f"need at least 3 light directions to triangulate, got {len(d)}")
+        raise CaptureError(f"need at least 3 light directions to triangulate, got {len(d)}",
+                           fix=_MORE_LIGHTS)
     d = normalize(d)
     dist, _ = cKDTree(d).query(d, k=2)
     if np.any(dist[:, 1] < 1e-9):
-        raise ValueError("duplicate light directions: each light must have its own direction")
+        raise CaptureError("duplicate light directions: each light must have its own direction",
+                           fix="remove the repeated lights from the light file")
     return d
 
 
@@ -241,29 +248,33 @@ def triangulate(directions: np.ndarray, full_sphere: bool = False) -> Triangulat
     Raises
     ------
     ValueError
+        ``directions`` is not of shape (n, 3).
+    CaptureError
         Fewer than 3 directions, duplicates, directions that are all coplanar (e.g. on one great
-        circle) or that do not surround the origin in full-sphere mode.
+        circle) or that do not surround the origin in full-sphere mode (a ValueError too).
     """
     d = _check_directions(directions)
     n = len(d)
     points = d if full_sphere else np.vstack([d, SOUTH_POLE])
     if not full_sphere and np.any(angle_between(d, SOUTH_POLE) < 1e-6):
-        raise ValueError("a dome capture cannot have a light at the south pole (0, 0, -1); "
-                         "use full_sphere=True")
+        raise CaptureError("a dome capture cannot have a light at the south pole (0, 0, -1)",
+                           fix="pass --full-sphere (full_sphere=True) for a light stage")
     try:
         hull = ConvexHull(points)
     except QhullError as exc:
-        raise ValueError(
+        raise CaptureError(
             "light directions are degenerate (coplanar or too few distinct directions): "
-            f"cannot triangulate them ({str(exc).splitlines()[0]})") from exc
+            f"cannot triangulate them ({str(exc).splitlines()[0]})", fix=_MORE_LIGHTS) from exc
     if np.any(hull.equations[:, 3] > -1e-9):
         where = "" if full_sphere else " together with the virtual south pole"
-        raise ValueError(
+        raise CaptureError(
             f"the hull of the light directions{where} does not enclose the origin: the lights "
-            "are (nearly) coplanar or, for full_sphere=True, all on one side of the sphere")
+            "are (nearly) coplanar or, for full_sphere=True, all on one side of the sphere",
+            fix=_MORE_LIGHTS)
     missing = np.setdiff1d(np.arange(n), hull.vertices)
     if len(missing):
-        raise ValueError(f"light directions {missing.tolist()} are not on the hull (degenerate)")
+        raise CaptureError(f"light directions {missing.tolist()} are not on the hull "
+                           "(degenerate)", fix=_MORE_LIGHTS)
     simplices = _oriented(points, hull.simplices, hull.equations[:, :3])
     if full_sphere:
         return Triangulation(d, simplices.astype(np.int64), True)

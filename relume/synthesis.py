@@ -39,6 +39,8 @@ from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 
 from relume.color import LUMINANCE_WEIGHTS
+from relume.config import DEFAULTS
+from relume.executor import may_launch_parallel_kernels
 from relume.patches import NNF, patchmatch, vote
 from relume.sphere import DROP_BELOW, nearest_directions, normalize, real_sh
 
@@ -60,12 +62,8 @@ __all__ = [
 
 #: Robust weight functions of the IRLS fit (kernel codes).
 _ROBUST = {"huber": 0, "tukey": 1, "none": 2}
-#: Tuning constants (95 % efficiency under Gaussian noise) of the Huber and Tukey weights.
-_HUBER_K = 1.345
-SLOPE_RIDGE = 1e-2      # relative ridge on degenerate band-1 SH coefficients (_fit_pixel)
-SPREAD_LIMIT = 0.02     # std of the sample directions (per axis) below which a slope is unknown
-_TUKEY_C = 4.685
-IRLS_TOLERANCE = 1e-3  # IRLS stops once no robust weight moves by more than this
+#: The defaults: the configuration's ``synthesis`` and ``priors`` sections.
+_SYNTH, _PRIORS = DEFAULTS.synthesis, DEFAULTS.priors
 
 
 # ---------------------------------------------------------------------------------------------
@@ -73,7 +71,7 @@ IRLS_TOLERANCE = 1e-3  # IRLS stops once no robust weight moves by more than thi
 # ---------------------------------------------------------------------------------------------
 
 def blur_neighbours(directions: np.ndarray, queries: np.ndarray,
-                    neighbours: int = 10) -> np.ndarray:
+                    neighbours: int = _SYNTH.shadow_blur_neighbours) -> np.ndarray:
     """Indices of the ``neighbours`` nearest directions of the upsampled set for each query.
 
     One kd-tree shared by all queries (paper 6.1: "averaging over the 10 nearest light
@@ -103,8 +101,8 @@ def _mean_of_maps(maps, nearest: np.ndarray) -> np.ndarray:
     return (lit.sum(axis=0, dtype=np.uint16) / np.float32(len(nearest))).astype(np.float32)
 
 
-def blurred_shadows(maps, queries, neighbours: int = 10, nearest: np.ndarray | None = None
-                    ) -> np.ndarray:
+def blurred_shadows(maps, queries, neighbours: int = _SYNTH.shadow_blur_neighbours,
+                    nearest: np.ndarray | None = None) -> np.ndarray:
     """Blurred shadow maps ``Sbar`` of several directions (paper 6.1; METHOD.md "Synthesis").
 
     ``Sbar`` is the mean of the binary shadow maps (1 = lit) of the ``neighbours`` nearest
@@ -133,7 +131,8 @@ def blurred_shadows(maps, queries, neighbours: int = 10, nearest: np.ndarray | N
     return out
 
 
-def blurred_shadow(maps, direction_or_index, neighbours: int = 10) -> np.ndarray:
+def blurred_shadow(maps, direction_or_index,
+                   neighbours: int = _SYNTH.shadow_blur_neighbours) -> np.ndarray:
     """Blurred shadow map ``Sbar`` of one direction (index into ``maps`` or a (3,) vector).
 
     See :func:`blurred_shadows`. Returns (H, W) float32.
@@ -143,7 +142,8 @@ def blurred_shadow(maps, direction_or_index, neighbours: int = 10) -> np.ndarray
     return blurred_shadows(maps, query, neighbours)[0]
 
 
-def target_shadow(maps, index: int, neighbours: int = 10) -> np.ndarray:
+def target_shadow(maps, index: int, neighbours: int = _SYNTH.shadow_blur_neighbours
+                  ) -> np.ndarray:
     """``Sbar_k`` of upsampled direction ``index``: the blurred map, and where
     ``maps.shadow_trust`` (:func:`sharp_shadow_trust`) trusts the capture's shadow maps,
     ``T S_k + (1 - T) Sbar_k`` with ``S_k`` the direction's own binary map. (H, W) float32."""
@@ -154,7 +154,8 @@ def target_shadow(maps, index: int, neighbours: int = 10) -> np.ndarray:
     return (maps.shadow_trust * own + (1.0 - maps.shadow_trust) * blurred).astype(np.float32)
 
 
-def measured_blurred_shadows(maps, neighbours: int = 10) -> np.ndarray:
+def measured_blurred_shadows(maps, neighbours: int = _SYNTH.shadow_blur_neighbours
+                             ) -> np.ndarray:
     """``Sbar`` of every measured direction (the ``Sbar_a, Sbar_b, Sbar_c`` of paper 6.1 that
     every target needs; compute once per field).
 
@@ -235,10 +236,12 @@ def _weighted_median(x, weights, n, order):  # pragma: no cover - numba
 
 @njit(cache=True)
 def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min_weight,
-               min_samples, iterations, robust, lum, max_gain, out, yy, vv, prior, rw, resid,
-               order, a, b, coef, top, work_a, work_b):  # pragma: no cover - numba
+               min_samples, iterations, robust, lum, max_gain, tuning, out, yy, vv, prior, rw,
+               resid, order, a, b, coef, top, work_a, work_b):  # pragma: no cover - numba
     """The fit of one pixel ``p`` (see :func:`_sh_fit_kernel`); returns the code, writes
-    ``out`` (C,). The other arguments after ``max_gain`` are scratch buffers."""
+    ``out`` (C,). ``tuning`` is ``(huber_k, tukey_c, slope_ridge, spread_limit,
+    irls_tolerance)``; the arguments after it are scratch buffers."""
+    huber_k, tukey_c, slope_ridge, spread_limit, irls_tolerance = tuning
     n_cand = cand.shape[0]
     channels = diffuse.shape[2]
     count = 0
@@ -297,14 +300,14 @@ def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min
         # feels it, but a degenerate one (a single ring of lights: z constant) no longer
         # extrapolates a wild slope across elevations; it falls back to the ring's level
         # (applied per slope axis in proportion to how degenerate the samples are along it:
-        # their weighted variance in that coordinate against SPREAD_LIMIT ** 2; zero for any
+        # their weighted variance in that coordinate against spread_limit ** 2; zero for any
         # set that spreads, so exact SH data is still reproduced exactly)
         a00 = a[0, 0] + 1e-30
         for u in range(1, 4):
             centred = a[u, u] - a[0, u] * a[0, u] / a00
             variance = centred / a00 * (0.28209479 / 0.48860251) ** 2   # in direction units
-            degenerate = max(0.0, 1.0 - variance / (SPREAD_LIMIT * SPREAD_LIMIT))
-            a[u, u] += SLOPE_RIDGE * a00 * degenerate + 1e-9 * a00
+            degenerate = max(0.0, 1.0 - variance / (spread_limit * spread_limit))
+            a[u, u] += slope_ridge * a00 * degenerate + 1e-9 * a00
         a[0, 0] += 1e-9 * a00
         if not _solve4(a, b, coef, work_a, work_b):
             break
@@ -325,14 +328,14 @@ def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min
         for i in range(count):
             r = resid[i]
             if tukey:
-                t = r / (_TUKEY_C * sigma)
+                t = r / (tukey_c * sigma)
                 new = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
             else:
-                lim = _HUBER_K * sigma
+                lim = huber_k * sigma
                 new = 1.0 if r <= lim else lim / r
             change = max(change, abs(new - rw[i]))
             rw[i] = new
-        if it > 0 and change < IRLS_TOLERANCE:
+        if it > 0 and change < irls_tolerance:
             break                       # the weights (hence the next solve) no longer move
     if not solved:
         return 0
@@ -347,9 +350,9 @@ def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min
 _CHUNK = 512  # pixels per parallel work item of the SH fit
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _sh_fit_kernel(pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min_weight,
-                   min_samples, iterations, robust, lum, max_gain, values,
+                   min_samples, iterations, robust, lum, max_gain, tuning, values,
                    ok):  # pragma: no cover - numba
     """Per pixel of ``pixels``: robust weighted least squares of the 4 two-band SH
     coefficients to the samples ``cand`` seen in the wanted state, evaluated at ``k``.
@@ -359,31 +362,54 @@ def _sh_fit_kernel(pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_s
     samples, their weighted mean (band 0 only), 0 = no sample or a singular system. Chunks of
     pixels run in parallel, each with its own scratch buffers.
     """
+    for chunk in prange((pixels.shape[0] + _CHUNK - 1) // _CHUNK):
+        _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
+                      min_weight, min_samples, iterations, robust, lum, max_gain, tuning, values,
+                      ok)
+
+
+@njit(cache=True, nogil=True)
+def _sh_fit_kernel_serial(pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
+                          min_weight, min_samples, iterations, robust, lum, max_gain, tuning,
+                          values, ok):  # pragma: no cover - numba
+    """:func:`_sh_fit_kernel` chunk after chunk in the calling thread (the same numbers), for
+    worker threads: numba's workqueue layer aborts when two threads launch parallel kernels."""
+    for chunk in range((pixels.shape[0] + _CHUNK - 1) // _CHUNK):
+        _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
+                      min_weight, min_samples, iterations, robust, lum, max_gain, tuning, values,
+                      ok)
+
+
+@njit(cache=True, nogil=True)
+def _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
+                  min_weight, min_samples, iterations, robust, lum, max_gain, tuning, values,
+                  ok):  # pragma: no cover - numba
+    """Pixels ``chunk * _CHUNK`` to ``(chunk + 1) * _CHUNK`` of :func:`_sh_fit_kernel`, with
+    their own scratch buffers."""
     n_cand = cand.shape[0]
     channels = diffuse.shape[2]
-    n_chunks = (pixels.shape[0] + _CHUNK - 1) // _CHUNK
-    for chunk in prange(n_chunks):
-        yy = np.empty((n_cand, 4))
-        vv = np.empty((n_cand, channels))
-        prior = np.empty(n_cand)
-        rw = np.empty(n_cand)
-        resid = np.empty(n_cand)
-        order = np.empty(n_cand, np.int64)
-        a = np.empty((4, 4))
-        b = np.empty((4, channels))
-        coef = np.zeros((4, channels))
-        top = np.empty(channels)
-        out = np.zeros(channels)
-        work_a = np.empty((4, 4))
-        work_b = np.empty((4, channels))
-        for q in range(chunk * _CHUNK, min((chunk + 1) * _CHUNK, pixels.shape[0])):
-            code = _fit_pixel(pixels[q], cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
-                              min_weight, min_samples, iterations, robust, lum, max_gain, out,
-                              yy, vv, prior, rw, resid, order, a, b, coef, top, work_a, work_b)
-            ok[q] = code
-            if code > 0:
-                for c in range(channels):
-                    values[q, c] = out[c]
+    yy = np.empty((n_cand, 4))
+    vv = np.empty((n_cand, channels))
+    prior = np.empty(n_cand)
+    rw = np.empty(n_cand)
+    resid = np.empty(n_cand)
+    order = np.empty(n_cand, np.int64)
+    a = np.empty((4, 4))
+    b = np.empty((4, channels))
+    coef = np.zeros((4, channels))
+    top = np.empty(channels)
+    out = np.zeros(channels)
+    work_a = np.empty((4, 4))
+    work_b = np.empty((4, channels))
+    for q in range(chunk * _CHUNK, min((chunk + 1) * _CHUNK, pixels.shape[0])):
+        code = _fit_pixel(pixels[q], cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
+                          min_weight, min_samples, iterations, robust, lum, max_gain, tuning,
+                          out, yy, vv, prior, rw, resid, order, a, b, coef, top, work_a,
+                          work_b)
+        ok[q] = code
+        if code > 0:
+            for c in range(channels):
+                values[q, c] = out[c]
 
 
 def _luminance_weights(channels: int) -> np.ndarray:
@@ -394,9 +420,15 @@ def _luminance_weights(channels: int) -> np.ndarray:
 
 def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarray,
                    sbar_measured: np.ndarray, measured_directions: np.ndarray, lit_state: bool,
-                   sh_neighbours: int = 16, min_samples: int = 6, min_weight: float = 0.5,
-                   robust: str = "tukey", irls_iterations: int = 5, max_gain: float = 2.0,
-                   bandwidth: float | None = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                   sh_neighbours: int = _SYNTH.sh_neighbours,
+                   min_samples: int = _SYNTH.min_samples, min_weight: float = _SYNTH.min_weight,
+                   robust: str = _SYNTH.robust, irls_iterations: int = _SYNTH.irls_iterations,
+                   max_gain: float = _SYNTH.max_gain, bandwidth: float | None = _SYNTH.bandwidth,
+                   huber_k: float = _SYNTH.huber_k, tukey_c: float = _SYNTH.tukey_c,
+                   slope_ridge: float = _SYNTH.slope_ridge,
+                   spread_limit: float = _SYNTH.spread_limit,
+                   irls_tolerance: float = _SYNTH.irls_tolerance
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Robust two-band SH extrapolation of one hypothesis at ``direction`` (paper 6.1 case 3).
 
     Sample selection (METHOD.md: "nearby measured directions observed in that state"): the
@@ -436,6 +468,13 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
     irls_iterations : IRLS re-weighting steps after the first solve (default 5).
     max_gain : upper clamp relative to the brightest selected sample (default 2).
     bandwidth : angular fall-off of the sample weights, see above (default 1; None: none).
+    huber_k, tukey_c : tuning constants of the Huber and Tukey weights, in robust standard
+        deviations (defaults 1.345 and 4.685: 95 % efficiency under Gaussian noise).
+    slope_ridge : relative ridge on the band-1 coefficients of a degenerate sample set
+        (default 1e-2).
+    spread_limit : standard deviation of the sample directions (per axis) below which the
+        slope along that axis counts as unknown and the ridge applies (default 0.02).
+    irls_tolerance : IRLS stops once no robust weight moves by more than this (default 1e-3).
 
     With fewer than ``min_samples`` (but at least one) selected samples only band 0 is fitted:
     the prior-weighted mean of the samples.
@@ -463,10 +502,12 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
         proximity = np.exp(-(angles / scale) ** 2)
     basis = np.ascontiguousarray(real_sh(measured_directions[cand], 2))
     basis_k = np.ascontiguousarray(real_sh(direction, 2)[0])
-    _sh_fit_kernel(pixels, cand, basis, basis_k, proximity, diffuse.reshape(n, h * w, c),
-                   sbar_measured.reshape(n, h * w), bool(lit_state), float(min_weight),
-                   int(min_samples), int(irls_iterations), _ROBUST[robust],
-                   _luminance_weights(c), float(max_gain), values, ok)
+    kernel = _sh_fit_kernel if may_launch_parallel_kernels() else _sh_fit_kernel_serial
+    kernel(pixels, cand, basis, basis_k, proximity, diffuse.reshape(n, h * w, c),
+           sbar_measured.reshape(n, h * w), bool(lit_state), float(min_weight),
+           int(min_samples), int(irls_iterations), _ROBUST[robust], _luminance_weights(c),
+           float(max_gain), (float(huber_k), float(tukey_c), float(slope_ridge),
+                             float(spread_limit), float(irls_tolerance)), values, ok)
     return values.astype(np.float32), ok
 
 
@@ -569,9 +610,13 @@ def _fall_back(part, missing, other, other_done, interp) -> None:
 
 def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray,
                 sbar_k: np.ndarray, sbar_measured: np.ndarray, diffuse: np.ndarray,
-                measured_directions: np.ndarray, sh_neighbours: int = 16, min_samples: int = 6,
-                min_weight: float = 0.5, robust: str = "tukey", irls_iterations: int = 5,
-                max_gain: float = 2.0, bandwidth: float | None = 1.0) -> Reconstruction:
+                measured_directions: np.ndarray, sh_neighbours: int = _SYNTH.sh_neighbours,
+                min_samples: int = _SYNTH.min_samples, min_weight: float = _SYNTH.min_weight,
+                robust: str = _SYNTH.robust, irls_iterations: int = _SYNTH.irls_iterations,
+                max_gain: float = _SYNTH.max_gain, bandwidth: float | None = _SYNTH.bandwidth,
+                huber_k: float = _SYNTH.huber_k, tukey_c: float = _SYNTH.tukey_c,
+                slope_ridge: float = _SYNTH.slope_ridge, spread_limit: float = _SYNTH.spread_limit,
+                irls_tolerance: float = _SYNTH.irls_tolerance) -> Reconstruction:
     """Reconstruction based on shadow maps, ``R_reco`` (paper 6.1; METHOD.md "Synthesis").
 
     Per pixel and per hypothesis (lit, shadowed), computed only where it has weight
@@ -596,8 +641,9 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     sbar_measured : (n, H, W) blurred shadow maps of the measured directions.
     diffuse : (n, H, W, C) highlight-free measured images ``D``.
     measured_directions : (n, 3).
-    sh_neighbours, min_samples, min_weight, robust, irls_iterations, max_gain, bandwidth :
-        the SH fit, see :func:`sh_extrapolate` (defaults 16, 6, 0.5, "tukey", 5, 2, 1).
+    sh_neighbours, min_samples, min_weight, robust, irls_iterations, max_gain, bandwidth,
+    huber_k, tukey_c, slope_ridge, spread_limit, irls_tolerance :
+        the SH fit, see :func:`sh_extrapolate` (defaults: the configuration's ``synthesis``).
 
     Returns
     -------
@@ -619,7 +665,9 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     sbar_c = sbar_measured[corners]
     fit_options = dict(sh_neighbours=sh_neighbours, min_samples=min_samples,
                        min_weight=min_weight, robust=robust, irls_iterations=irls_iterations,
-                       max_gain=max_gain, bandwidth=bandwidth)
+                       max_gain=max_gain, bandwidth=bandwidth, huber_k=huber_k, tukey_c=tukey_c,
+                       slope_ridge=slope_ridge, spread_limit=spread_limit,
+                       irls_tolerance=irls_tolerance)
     direction = normalize(np.asarray(direction, dtype=np.float64))
     common = (direction, diffuse, sbar_measured, measured_directions, fit_options)
     need_lit, need_sh = sbar_k > 0, sbar_k < 1
@@ -657,9 +705,12 @@ def _tiles(centres: np.ndarray, tile: int, pad: int):
 
 
 def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: np.ndarray,
-               radius: int = 3, iterations: int = 3, sigma_percentile: float = 5.0,
-               seed: int = 0, patch_iterations: int = 1, search_radius: int | None = None,
-               locality: float = 0.05, samples: int = 1, tile: int = 64) -> np.ndarray:
+               radius: int = _PRIORS.window_radius, iterations: int = _PRIORS.iterations,
+               sigma_percentile: float = _PRIORS.sigma_percentile, seed: int = 0,
+               patch_iterations: int = _PRIORS.patch_iterations,
+               search_radius: int | None = _PRIORS.search_radius,
+               locality: float = _PRIORS.locality, samples: int = _PRIORS.samples,
+               tile: int = _PRIORS.tile, image: int = 0) -> np.ndarray:
     """Regularisation with image-based priors (paper 6.2; METHOD.md "Synthesis").
 
     Wexler et al.'s iterations restricted to ``uncertain``: every window of radius ``radius``
@@ -679,7 +730,10 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
     one window radius costs ``locality`` times the mean squared intensity of the estimate over
     the uncertain pixels (so the term is independent of the image's exposure). Work is
     restricted to ``tile`` x ``tile`` tiles holding window centres, each searched within its
-    own box padded by ``radius + search_radius``; the votes are cast once over the image.
+    own box padded by ``radius + search_radius``; the votes are cast once over the image. The
+    random draws of a pixel are keyed by its position, the iteration, ``seed`` and ``image``
+    (:func:`relume.patches.patchmatch`), so they do not depend on the tiling; the result
+    still may, as propagation only reaches within a tile and the source box clips the search.
 
     ``sigma_percentile`` defaults to 5, not Wexler's 75: here the estimate is already close,
     and with 75 the vote mixes in poorly matching windows and softens hard shadow edges
@@ -694,13 +748,15 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
     radius : window radius L (7x7 windows: 3).
     iterations : regularisation iterations (paper: 3).
     sigma_percentile : percentile of the distances taken as ``sigma^2`` (Wexler: 75).
-    seed : seed of the patch search; the result is deterministic for it.
+    seed : the run's seed; with ``image`` it keys the random draws of the patch search, and
+        the result is deterministic for it.
     patch_iterations : PatchMatch passes per regularisation iteration (the field carries over
-        between iterations). Default 2.
+        between iterations). Default 1.
     search_radius : random-search radius in pixels (default ``2 (2 radius + 1)``).
     locality : displacement penalty, see above. Default 0.05.
     samples : random-search tries per radius (see :func:`relume.patches.patchmatch`).
     tile : tile size of the search.
+    image : which image of the synthesised set this is (the key of the random draws).
 
     Returns
     -------
@@ -730,10 +786,10 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
     for it in range(int(iterations)):
         dist = np.full((h, w), np.inf, np.float32)
         scale = np.ones((h, w), np.float32)
-        for t, (core, box) in enumerate(boxes):
+        for core, box in boxes:
             nnf = _search_tile(current, sources, centres, core, box, index, ys, xs, radius,
-                               patch_iterations, per_px2, search_radius, samples,
-                               seed + 7919 * it + t)
+                               patch_iterations, per_px2, search_radius, samples, seed, image,
+                               it)
             sel = nnf.matched
             oy, ox = box[0].start, box[1].start
             for full, part in ((index, nnf.index), (dist, nnf.distance), (scale, nnf.scale)):
@@ -748,8 +804,9 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
 
 
 def _search_tile(current, sources, centres, core, box, index, ys, xs, radius, iterations,
-                 per_px2, search_radius, samples, seed) -> NNF:
-    """PatchMatch of the centres in one tile core, within the tile's padded box."""
+                 per_px2, search_radius, samples, seed, image, pass_index) -> NNF:
+    """PatchMatch of the centres in one tile core, within the tile's padded box (draws keyed
+    by the box's origin in the image, so a pixel draws the same numbers in any tiling)."""
     oy, ox = box[0].start, box[1].start
     target = current[box]
     bh, bw = target.shape[:2]
@@ -761,46 +818,47 @@ def _search_tile(current, sources, centres, core, box, index, ys, xs, radius, it
     return patchmatch(target, sources[:, box[0], box[1]], radius=radius,
                       iterations=iterations, target_mask=mask, locality=per_px2 * bh * bw,
                       scale_invariant=True, search_radius=int(search_radius), seed=seed,
-                      init=init, samples=samples)
+                      init=init, samples=samples, image=image, origin=(oy, ox),
+                      pass_index=pass_index)
 
 
 # ---------------------------------------------------------------------------------------------
 # Where the capture allows sharp shadow maps (our addition to paper 6.1)
 # ---------------------------------------------------------------------------------------------
 
-_SHARPNESS: dict = {}
-
-
-def _sharpness_errors(triple):
+def _sharpness_errors(triple, inputs: dict):
     """Per-pixel sRGB luminance errors at one validation direction ``m`` of the reconstruction
-    from its two neighbours with the sharp and with the blurred predicted shadow map."""
+    from its two neighbours with the sharp and with the blurred predicted shadow map (a task
+    of the executor)."""
     from relume.color import linear_to_srgb as encode, luminance
     from relume.levelset import blend_shadow_maps
 
     i, m, j, t = triple
-    s = _SHARPNESS
-    lit, sbar, diffuse, directions = s["lit"], s["sbar"], s["diffuse"], s["directions"]
-    sharp = blend_shadow_maps(lit[i], lit[j]).astype(np.float32)
+    s = inputs
+    lit, diffuse, directions = s["lit"], s["diffuse"], s["directions"]
+    sharp = blend_shadow_maps(lit[i], lit[j], **s["levelset_options"]).astype(np.float32)
     blurred = (lit[i].astype(np.float32) + sharp + lit[j]) / 3.0
     truth = encode(luminance(np.asarray(diffuse[m], np.float32)))
-    own = sbar[m].copy()
+    sbar = s["sbar"].copy()   # the inputs are shared by all tasks, so read-only
     sbar[m] = 0.5        # m's own samples are neither lit nor shadowed enough to be fitted
-    try:
-        errors = []
-        for sbar_m in (sharp, blurred):
-            reco = reconstruct(directions[m], np.array([i, j, i]), np.array([1.0 - t, t, 0.0]),
-                               sbar_m, sbar, diffuse, directions, **s["options"])
-            errors.append(np.abs(encode(luminance(reco.image)) - truth))
-    finally:
-        sbar[m] = own
+    errors = []
+    for sbar_m in (sharp, blurred):
+        reco = reconstruct(directions[m], np.array([i, j, i]), np.array([1.0 - t, t, 0.0]),
+                           sbar_m, sbar, diffuse, directions, **s["options"])
+        errors.append(np.abs(encode(luminance(reco.image)) - truth))
     return errors
 
 
 def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndarray,
                        sbar_measured: np.ndarray, full_sphere: bool = False,
-                       sigma: float = 8.0, sharpness: float = 4.0, margin: float = 1.5,
-                       evidence: float = 1e-4, t_range: tuple[float, float] = (0.4, 0.6),
-                       workers: int = 1, reconstruct_options: dict | None = None) -> np.ndarray:
+                       sigma: float = _SYNTH.sharp_trust_sigma,
+                       sharpness: float = _SYNTH.sharp_trust_sharpness,
+                       margin: float = _SYNTH.sharp_trust_margin,
+                       evidence: float = _SYNTH.sharp_trust_evidence,
+                       t_range: tuple[float, float] = _SYNTH.sharp_trust_t_range,
+                       executor=None, reconstruct_options: dict | None = None,
+                       min_opposition: float = _SYNTH.sharp_trust_min_opposition,
+                       levelset_options: dict | None = None) -> np.ndarray:
     """Where this capture's shadow maps are precise enough to be used without the blur.
 
     Our addition to paper 6.1. The paper mixes the two hypotheses with ``Sbar_k``, the mean
@@ -847,23 +905,28 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
     full_sphere : light-stage triangulation.
     sigma, sharpness, margin, evidence : see above (defaults 8 px, 4, 1.5, 1e-4).
     t_range : positions of ``m`` on its validation edge that count.
-    workers : processes.
+    executor : runs the validation reconstructions (:mod:`relume.executor`; serial when None).
     reconstruct_options : keyword arguments of :func:`reconstruct`.
+    min_opposition : how nearly opposite the neighbours of ``m`` must lie
+        (:func:`relume.upsampling.validation_triples`).
+    levelset_options : keyword arguments of :func:`relume.levelset.blend_shadow_maps`.
 
     Returns (H, W) float32 in [0, 1].
     """
     from relume.upsampling import validation_error_sums, validation_triples
 
-    triples = [tr for tr in validation_triples(directions, full_sphere)
-               if t_range[0] <= tr[3] <= t_range[1] and (lit[tr[0]] != lit[tr[2]]).any()]
+    triples = [tr for tr in validation_triples(directions, full_sphere, min_opposition, t_range)
+               if (lit[tr[0]] != lit[tr[2]]).any()]
     shape = np.asarray(lit[0]).shape
     if not triples:
         return np.zeros(shape, np.float32)
     e_sharp, e_blur = validation_error_sums(
-        _sharpness_errors, triples, shape, sigma, workers, _SHARPNESS,
-        lit=np.asarray(lit, bool), sbar=np.array(sbar_measured, np.float32),
-        diffuse=np.asarray(diffuse, np.float32), directions=np.asarray(directions, np.float64),
-        options=dict(reconstruct_options or {}))
+        _sharpness_errors, triples, shape, sigma, executor,
+        dict(lit=np.asarray(lit, bool), sbar=np.asarray(sbar_measured, np.float32),
+             diffuse=np.asarray(diffuse, np.float32),
+             directions=np.asarray(directions, np.float64),
+             options=dict(reconstruct_options or {}),
+             levelset_options=dict(levelset_options or {})))
     floor = (evidence * len(triples)) ** sharpness
     blur_p = e_blur ** sharpness
     return (blur_p / (blur_p + (margin * e_sharp) ** sharpness + floor)).astype(np.float32)
@@ -873,7 +936,7 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
 # The whole of section 6 for one target
 # ---------------------------------------------------------------------------------------------
 
-def prior_sources(maps, index: int, count: int = 6) -> np.ndarray:
+def prior_sources(maps, index: int, count: int = _PRIORS.sources) -> np.ndarray:
     """Measured directions whose ``D`` serve as image-based priors for target ``index``
     (paper 6.2: "using only input images for neighbouring light conditions is sufficient"):
     the corners of its triangle (largest weight first), then the nearest other measured
@@ -897,8 +960,8 @@ class SynthesisStats:
 
 
 def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
-               priors: bool = True, neighbours: int | None = None,
-               sbar_k: np.ndarray | None = None, prior_count: int = 6, config=None,
+               priors: bool | None = None, neighbours: int | None = None,
+               sbar_k: np.ndarray | None = None, prior_count: int | None = None, config=None,
                reconstruct_options: dict | None = None,
                regularise_options: dict | None = None) -> tuple[np.ndarray, SynthesisStats]:
     """Synthesise the image of direction ``index`` of the upsampled set (paper section 6).
@@ -915,17 +978,18 @@ def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
     maps : relume.upsampling.UpsampledMaps.
     diffuse : (n, H, W, C) highlight-free measured images ``D``.
     sbar_measured : (n, H, W) from :func:`measured_blurred_shadows` (with
-        ``config.shadow_blur_neighbours``).
-    priors : run the regularisation of paper 6.2.
-    neighbours : directions averaged into ``Sbar_k``; default ``config.shadow_blur_neighbours``
-        (the paper's 10).
+        ``config.synthesis.shadow_blur_neighbours``).
+    priors : run the regularisation of paper 6.2; default ``config.priors.enabled``.
+    neighbours : directions averaged into ``Sbar_k``; default
+        ``config.synthesis.shadow_blur_neighbours`` (the paper's 10).
     sbar_k : optional precomputed ``Sbar_k``. Computed here it is the blurred map, mixed with
         the target's own map by ``maps.shadow_trust`` where that is set
         (:func:`sharp_shadow_trust`).
-    prior_count : number of neighbouring measured images used as priors.
-    config : relume.config.Config (defaults when None): ``shadow_blur_neighbours``,
-        ``prior_window_radius``, ``prior_iterations`` and ``seed`` (the patch search of
-        target ``index`` uses ``seed + index``, so every image is reproducible on its own).
+    prior_count : number of neighbouring measured images used as priors; default
+        ``config.priors.sources``.
+    config : relume.config.Config (defaults when None): its ``synthesis`` section (the SH fit),
+        its ``priors`` section and ``seed`` (the patch search of target ``index`` draws keyed
+        by ``seed`` and ``index``, so every image is reproducible on its own).
     reconstruct_options, regularise_options : extra keyword arguments of :func:`reconstruct`
         and :func:`regularise` (they override the configuration).
 
@@ -933,23 +997,23 @@ def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
     -------
     image (H, W, C) float32 and its :class:`SynthesisStats`.
     """
-    from relume.config import Config
-
-    config = config or Config()
+    config = config or DEFAULTS
+    priors = config.priors.enabled if priors is None else priors
     if neighbours is None:
-        neighbours = config.shadow_blur_neighbours
+        neighbours = config.synthesis.shadow_blur_neighbours
     if sbar_k is None:
         sbar_k = target_shadow(maps, int(index), neighbours)
     n = maps.n_measured
+    fit_options = {**config.synthesis.fit_options(), **(reconstruct_options or {})}
     reco = reconstruct(maps.directions[index], maps.triangle[index], maps.weights[index],
-                       sbar_k, sbar_measured, diffuse, maps.directions[:n],
-                       **(reconstruct_options or {}))
+                       sbar_k, sbar_measured, diffuse, maps.directions[:n], **fit_options)
     image = reco.image
     regularised = 0.0
     if priors and reco.uncertain.any():
-        sources = diffuse[prior_sources(maps, index, prior_count)]
-        options = dict(radius=config.prior_window_radius, iterations=config.prior_iterations,
-                       seed=int(config.seed) + int(index))
+        count = config.priors.sources if prior_count is None else prior_count
+        sources = diffuse[prior_sources(maps, index, count)]
+        options = dict(config.priors.regularise_options(), seed=int(config.seed),
+                       image=int(index))
         options.update(regularise_options or {})
         image = regularise(image, reco.uncertain, sources, **options)
         regularised = float(reco.uncertain.mean())

@@ -10,11 +10,11 @@ map (bit-packed, 1 bit a pixel) and its highlight layer (sparse: highlight layer
 black), and the triangle of MEASURED directions that contains it with its barycentric weights
 (what the synthesis of section 6 interpolates from).
 
-Edges are independent within a level, so they run in a pool of worker processes (forked, so the
-maps of the level are shared, not copied); each edge's result depends only on its two ends,
-so the result does not depend on the number of workers. Edges whose shadow blending lost a
-shadow (paper section 7.1: too little overlap between the two shadows) are reported in
-``UpsampledMaps.reports``, never hidden.
+Edges are independent within a level, so they are tasks of an executor
+(:mod:`relume.executor`) that receive the maps of the level as their inputs; each edge's result
+depends only on its two ends, so the result does not depend on the backend or the number of
+workers. Edges whose shadow blending lost a shadow (paper section 7.1: too little overlap
+between the two shadows) are reported in ``UpsampledMaps.reports``, never hidden.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from typing import Iterable
 
 import numpy as np
 
-from relume.parallel import counted, fork_map
+from relume.executor import Executor, SerialExecutor, counted
+from relume.config import DEFAULTS
 from relume.segmentation import pack_shadow_maps, unpack_shadow_maps
 from relume.sphere import barycentric_weights, edges, normalize, triangulate
 
@@ -173,7 +174,8 @@ def mix_with_cross_fade(flowed: np.ndarray, highlight_a: np.ndarray, highlight_b
 # ---------------------------------------------------------------------------------------------
 
 def validation_triples(directions: np.ndarray, full_sphere: bool = False,
-                       min_opposition: float = 0.85, t_range: tuple[float, float] = (0.25, 0.75)
+                       min_opposition: float = DEFAULTS.flow.trust_min_opposition,
+                       t_range: tuple[float, float] = DEFAULTS.flow.trust_t_range
                        ) -> list[tuple[int, int, int, float]]:
     """Measured directions that lie between two of their neighbours, as ``(i, m, j, t)``.
 
@@ -204,35 +206,28 @@ def validation_triples(directions: np.ndarray, full_sphere: bool = False,
     return triples
 
 
-def validation_error_sums(task, triples, shape: tuple[int, int], sigma: float, workers: int,
-                          shared: dict, **inputs) -> tuple[np.ndarray, np.ndarray]:
-    """Run ``task`` (a triple -> two (H, W) per-pixel error maps of two ways to predict the
-    validation direction) over ``triples`` in worker processes, which see ``inputs`` in the
-    module dict ``shared`` (emptied afterwards); returns both error maps summed over the
-    triples and blurred with a Gaussian of ``sigma`` px (float64)."""
+def validation_error_sums(task, triples, shape: tuple[int, int], sigma: float,
+                          executor: Executor | None, inputs: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Run ``task(triple, inputs)`` (-> two (H, W) per-pixel error maps of two ways to predict
+    the validation direction) over ``triples`` on ``executor`` (serial when None); returns
+    both error maps summed over the triples in their order and blurred with a Gaussian of
+    ``sigma`` px (float64)."""
     import cv2
 
     sums = [np.zeros(shape, np.float64), np.zeros(shape, np.float64)]
-    shared.update(inputs)
-    try:
-        for errors in fork_map(task, triples, workers, 4):
-            for total, error in zip(sums, errors):
-                total += error
-    finally:
-        shared.clear()
+    for errors in (executor or SerialExecutor()).map(task, triples, inputs, chunksize=4):
+        for total, error in zip(sums, errors):
+            total += error
     return tuple(cv2.GaussianBlur(total, (0, 0), sigma) for total in sums)
 
 
-_TRUST: dict = {}
-
-
-def _validation_errors(triple):
+def _validation_errors(triple, inputs: dict):
     """Per-pixel sRGB errors of the flow and of the cross-fade at one validation direction."""
     from relume.color import linear_to_srgb as encode, luminance
     from relume.flow import interpolate_highlights
 
     i, m, j, t = triple
-    diffuse, highlight, params = _TRUST["diffuse"], _TRUST["highlight"], _TRUST["params"]
+    diffuse, highlight, params = inputs["diffuse"], inputs["highlight"], inputs["params"]
     h_i, h_j = np.asarray(highlight[i], np.float32), np.asarray(highlight[j], np.float32)
     d_m = np.asarray(diffuse[m], np.float32)
     truth = encode(luminance(d_m + np.asarray(highlight[m], np.float32)))
@@ -243,9 +238,14 @@ def _validation_errors(triple):
 
 
 def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight: np.ndarray,
-                         full_sphere: bool = False, flow_params=None, sigma: float = 8.0,
-                         sharpness: float = 4.0, margin: float = 2.0, evidence: float = 1e-4,
-                         workers: int = 1) -> np.ndarray:
+                         full_sphere: bool = False, flow_params=None,
+                         sigma: float = DEFAULTS.flow.trust_sigma,
+                         sharpness: float = DEFAULTS.flow.trust_sharpness,
+                         margin: float = DEFAULTS.flow.trust_margin,
+                         evidence: float = DEFAULTS.flow.trust_evidence,
+                         min_opposition: float = DEFAULTS.flow.trust_min_opposition,
+                         t_range: tuple[float, float] = DEFAULTS.flow.trust_t_range,
+                         executor: Executor | None = None) -> np.ndarray:
     """Where the optical flow interpolates this capture's highlights better than a cross-fade.
 
     Our addition to paper 5.1, which assumes the flow always finds the highlight's motion. At
@@ -293,17 +293,18 @@ def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight:
     sharpness : exponent ``p`` (default 4).
     margin : factor ``b`` on the flow's error (default 2).
     evidence : per-validation error (sRGB units) below which the flow is kept (default 1e-4).
-    workers : processes for the validation flows.
+    min_opposition, t_range : which measured directions validate (:func:`validation_triples`).
+    executor : runs the validation flows (:mod:`relume.executor`; serial when None).
 
     Returns (H, W) float32 in [0, 1].
     """
-    triples = validation_triples(directions, full_sphere)
+    triples = validation_triples(directions, full_sphere, min_opposition, t_range)
     shape = np.asarray(diffuse[0]).shape[:2]
     if not triples:
         return np.ones(shape, np.float32)
-    e_flow, e_fade = validation_error_sums(_validation_errors, triples, shape, sigma, workers,
-                                           _TRUST, diffuse=diffuse, highlight=highlight,
-                                           params=flow_params)
+    e_flow, e_fade = validation_error_sums(
+        _validation_errors, triples, shape, sigma, executor,
+        dict(diffuse=diffuse, highlight=highlight, params=flow_params))
     floor = (evidence * len(triples)) ** sharpness
     fade_p = e_fade ** sharpness
     flow_p = (margin * e_flow) ** sharpness
@@ -311,15 +312,13 @@ def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight:
 
 
 
-_LEVEL: dict = {}
-
-
-def _edge_task(edge: tuple[int, int]):
-    """One edge of the current level, in a worker (maps shared through fork)."""
+def _edge_task(edge: tuple[int, int], inputs: dict):
+    """One edge of the current level (a task of the executor; ``inputs``: the level's maps
+    and the parameters)."""
     a, b = edge
-    maps = _LEVEL["maps"]
+    maps = inputs["maps"]
     lit_k, highlight_k, info = midpoint_maps(maps.lit(a), maps.lit(b), maps.highlight[a],
-                                             maps.highlight[b], _LEVEL["flow"], _LEVEL["levelset"],
+                                             maps.highlight[b], inputs["flow"], inputs["levelset"],
                                              maps.flow_trust)
     packed, _ = pack_shadow_maps(lit_k[None])
     flat = highlight_k.reshape(-1, highlight_k.shape[-1])
@@ -332,9 +331,10 @@ def _edge_task(edge: tuple[int, int]):
 # The subdivision driver
 # ---------------------------------------------------------------------------------------------
 
-def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray, levels: int = 2,
+def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray,
+                  levels: int = DEFAULTS.levels,
                   full_sphere: bool = False, flow_params=None, levelset_params: dict | None = None,
-                  workers: int = 1, progress: bool = False, only_edges=None,
+                  executor: Executor | None = None, progress: bool = False, only_edges=None,
                   flow_trust: np.ndarray | None = None) -> UpsampledMaps:
     """Subdivide the light mesh ``levels`` times, synthesising the maps of every midpoint.
 
@@ -352,7 +352,7 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
     full_sphere : triangulate as a light stage (no virtual pole).
     flow_params : :class:`relume.flow.FlowParameters` (defaults when None).
     levelset_params : keyword arguments of :func:`relume.levelset.blend_shadow_maps`.
-    workers : processes over the edges of a level.
+    executor : runs the edges of a level (:mod:`relume.executor`; serial when None).
     progress : show a progress bar per level.
     only_edges : optional function ``(level, edges (e, 2), directions) -> bool mask`` choosing
         which edges to subdivide (for synthesising only what a rendering needs); default all.
@@ -370,15 +370,15 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
         weights=np.zeros((0, 3)), reports=[],
         flow_trust=None if flow_trust is None else np.asarray(flow_trust, np.float32))
     for level in range(1, levels + 1):
-        _subdivide_once(maps, level, full_sphere, flow_params, levelset_params, workers, progress,
-                        only_edges)
+        _subdivide_once(maps, level, full_sphere, flow_params, levelset_params,
+                        executor or SerialExecutor(), progress, only_edges)
     measured = triangulate(maps.directions[:n], full_sphere=full_sphere)
     maps.triangle, maps.weights = barycentric_weights(measured, maps.directions)
     return maps
 
 
 def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_params,
-                    levelset_params, workers: int, progress: bool, only_edges) -> None:
+                    levelset_params, executor: Executor, progress: bool, only_edges) -> None:
     from tqdm import tqdm
 
     tri = triangulate(maps.directions, full_sphere=full_sphere)
@@ -387,13 +387,13 @@ def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_par
         pairs = pairs[np.asarray(only_edges(level, pairs, maps.directions), dtype=bool)]
     start = len(maps.directions)
     midpoints = normalize(maps.directions[pairs[:, 0]] + maps.directions[pairs[:, 1]])
-    _LEVEL.update(maps=maps, flow=flow_params, levelset=levelset_params)
+    inputs = dict(maps=maps, flow=flow_params, levelset=levelset_params)
     bar = tqdm(total=len(pairs), desc=f"level {level} edges", unit="edge", leave=False,
                disable=None if progress else True)
     new_packed = []
     try:
         for k, (packed, index, values, warning) in enumerate(
-                counted(fork_map(_edge_task, [tuple(p) for p in pairs], workers, 16), bar)):
+                counted(executor.map(_edge_task, [tuple(p) for p in pairs], inputs, 16), bar)):
             new_packed.append(packed)
             maps.highlight.indices.append(index)
             maps.highlight.values.append(values)
@@ -402,7 +402,6 @@ def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_par
                                                start + k, warning))
     finally:
         bar.close()
-        _LEVEL.clear()
     if new_packed:
         maps.lit_packed = np.concatenate([maps.lit_packed, np.stack(new_packed)])
     maps.directions = np.concatenate([maps.directions, midpoints])
@@ -411,10 +410,12 @@ def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_par
 
 
 def edge_strip(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,
-               highlight_b: np.ndarray, levels: int = 3, flow_params=None):
+               highlight_b: np.ndarray, levels: int = 3, flow_params=None,
+               levelset_params: dict | None = None):
     """Maps along one edge by recursive midpoints: ``2**levels + 1`` samples from ``a`` to
     ``b`` (t = 0, 1/2**levels, ..., 1), each inner one the midpoint of its two neighbours at
-    the level that made it, exactly as the subdivision makes them.
+    the level that made it, exactly as the subdivision makes them (``flow_params`` and
+    ``levelset_params`` as in :func:`upsample_maps`).
 
     Returns ``(t (k,), lit (k, H, W) bool, highlight (k, H, W, C), warnings list)``.
     """
@@ -428,7 +429,7 @@ def edge_strip(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,
         for left in range(0, count - 1, step):
             mid, right = left + step // 2, left + step
             lit[mid], high[mid], info = midpoint_maps(lit[left], lit[right], high[left], high[right],
-                                                      flow_params)
+                                                      flow_params, levelset_params)
             if info.vanished:
                 warnings.append(f"t={mid / (count - 1):.3f}: {info.warning}")
         step //= 2

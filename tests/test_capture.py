@@ -18,6 +18,7 @@ from conftest import make_rti_folder, ring_directions, write_png8
 from relume.capture import parse_lp, save
 from relume.cli import main
 from relume.color import linear_to_srgb, srgb_to_linear
+from relume.errors import OutputError
 from relume.imageio import read_image, write_image
 
 
@@ -182,7 +183,7 @@ def test_png16_round_trip_is_lossless_after_quantisation(tmp_path: Path, rti_fol
 def test_save_refuses_to_overwrite_and_replaces_atomically(tmp_path: Path, rti_folder: Path) -> None:
     field = relume.load(rti_folder)
     save(field, tmp_path / "out")
-    with pytest.raises(relume.CaptureError, match="already exists"):
+    with pytest.raises(OutputError, match="already exists"):
         save(field, tmp_path / "out")
     save(field.subset([0, 1]), tmp_path / "out", overwrite=True)
     assert relume.load(tmp_path / "out").n == 2

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 import relume
 from relume.cli import main
-from relume.config import Config
+from relume.config import DEFAULTS, Config
 from relume.errors import CaptureError
 from relume.pipeline import predict_superres, synthesise_all, upsample
 from relume.synthetic import default_scene, dome_directions, midpoint_directions, render_field
@@ -24,6 +24,9 @@ def capture():
     return render_field(default_scene(width=48, height=36), dome_directions(30))
 
 
+ONE_LEVEL = DEFAULTS.with_overrides({"levels": 1})
+
+
 def folder_digest(folder: Path) -> dict[str, str]:
     return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(folder.rglob("*")) if p.is_file()}
@@ -32,7 +35,7 @@ def folder_digest(folder: Path) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def full_run(capture, tmp_path_factory):
     out = tmp_path_factory.mktemp("full") / "dense"
-    upsample(capture, out, levels=1, workers=1)
+    upsample(capture, out, ONE_LEVEL, workers=1)
     return out
 
 
@@ -48,8 +51,9 @@ def test_output_is_a_capture_with_its_description(capture, full_run) -> None:
     assert "seconds" not in json.dumps(description)  # timings only in the log
     assert 0.0 <= description["highlight_flow_trust"] <= 1.0
     assert 0.0 <= description["sharp_shadow_trust"] <= 1.0
-    assert description["config"]["shadow_sharpness_check"] is True
-    assert description["config"]["highlight_flow_check"] is True
+    assert Config.from_dict(description["config"]) == ONE_LEVEL  # the configuration, once
+    assert "levels" not in description and "priors" not in description
+    assert "execution" not in description["config"]
     np.testing.assert_array_equal(dense.images[:capture.n], capture.images)  # measured kept exactly
     assert np.all(np.isfinite(dense.images)) and dense.images.min() >= 0
     assert not any(p.name.startswith(".") for p in full_run.parent.iterdir())  # work folder gone
@@ -57,28 +61,28 @@ def test_output_is_a_capture_with_its_description(capture, full_run) -> None:
 
 def test_rerun_is_byte_identical(capture, full_run, tmp_path: Path) -> None:
     again = tmp_path / "dense"
-    upsample(capture, again, levels=1, workers=2)
+    upsample(capture, again, ONE_LEVEL, workers=2)
     assert folder_digest(again) == folder_digest(full_run)
 
 
 @pytest.mark.parametrize("stop", ["segmentation", "maps", "synthesis-partial"])
 def test_killed_run_resumes_to_the_same_result(capture, full_run, tmp_path: Path, stop: str) -> None:
     out = tmp_path / "dense"
-    upsample(capture, out, levels=1, stop_after=stop)
+    upsample(capture, out, ONE_LEVEL, stop_after=stop)
     assert not out.exists()  # nothing half-written where the output goes
-    summary = upsample(capture, out, levels=1, resume=True)
+    summary = upsample(capture, out, ONE_LEVEL, resume=True)
     assert summary.resumed  # the finished stages were reused
     assert folder_digest(out) == folder_digest(full_run)
 
 
 def test_resume_refuses_changed_inputs_or_configuration(capture, tmp_path: Path) -> None:
     out = tmp_path / "dense"
-    upsample(capture, out, levels=1, stop_after="maps")
+    upsample(capture, out, ONE_LEVEL, stop_after="maps")
     with pytest.raises(CaptureError, match="configuration changed"):
-        upsample(capture, out, Config(f_lit=0.8), levels=1, resume=True)
+        upsample(capture, out, ONE_LEVEL.with_overrides({"shadows.f_lit": 0.8}), resume=True)
     changed = relume.ReflectanceField(capture.images * 1.01, capture.directions, capture.names)
     with pytest.raises(CaptureError, match="input capture changed"):
-        upsample(changed, out, levels=1, resume=True)
+        upsample(changed, out, ONE_LEVEL, resume=True)
 
 
 def test_synthesis_streams_images_to_disk(capture, tmp_path: Path) -> None:
@@ -92,7 +96,7 @@ def test_synthesis_streams_images_to_disk(capture, tmp_path: Path) -> None:
     folder = tmp_path / "images"
     folder.mkdir()
     tracemalloc.start()
-    synthesise_all(capture, seg, maps, folder, Config(), priors=False, fmt="exr", workers=1,
+    synthesise_all(capture, seg, maps, folder, DEFAULTS.with_overrides({"priors.enabled": False}),
                    progress=False)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
@@ -105,7 +109,7 @@ def test_bench_superres_equals_the_full_run(capture, full_run) -> None:
     from relume.relight import fit
 
     queries = midpoint_directions(capture.directions, 5, seed=3)
-    predicted, info = predict_superres(capture, queries, config=Config(levels=1), workers=1)
+    predicted, info = predict_superres(capture, queries, config=ONE_LEVEL, workers=1)
     dense = relume.load(full_run)
     expected = fit(dense, "linear").render(queries)
     np.testing.assert_allclose(predicted, expected, rtol=1e-5, atol=1e-6)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from relume.executor import ProcessExecutor
 from relume.synthetic import default_scene, dome_directions, render
 from relume import upsampling as up
 from relume.upsampling import SparseLayers, edge_strip, upsample_maps
@@ -54,8 +55,9 @@ def scene_maps():
 
 def test_result_does_not_depend_on_the_number_of_workers(scene_maps) -> None:
     _, directions, truth = scene_maps
-    one = upsample_maps(directions, truth.lit, truth.specular, levels=1, workers=1)
-    two = upsample_maps(directions, truth.lit, truth.specular, levels=1, workers=2)
+    one = upsample_maps(directions, truth.lit, truth.specular, levels=1)
+    two = upsample_maps(directions, truth.lit, truth.specular, levels=1,
+                        executor=ProcessExecutor(2))
     np.testing.assert_array_equal(one.lit_packed, two.lit_packed)
     for i in range(len(one.highlight)):
         np.testing.assert_array_equal(one.highlight[i], two.highlight[i])
