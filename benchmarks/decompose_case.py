@@ -15,6 +15,7 @@ import sys, time, numpy as np, relume
 from relume.relight import fit
 from relume.pipeline import _prepared
 from relume.config import Config
+from relume.executor import executor_from_config
 from relume.sphere import barycentric_weights, triangulate
 from relume.synthesis import measured_blurred_shadows, reconstruct, blurred_shadow, _interpolate
 from relume import evaluate as ev
@@ -23,7 +24,8 @@ d = f'/work/shared/data/synthrti/{case}/'
 tr = relume.load(d + 'Dome'); te = relume.load(d + 'Test')
 cfg = Config()
 t0=time.time()
-seg, maps = _prepared(tr, cfg, 2)
+with executor_from_config(cfg.execution, workers=2) as executor:
+    seg, maps = _prepared(tr, cfg, executor)
 print("prep", time.time()-t0, "trust", None if maps.flow_trust is None else float(maps.flow_trust.mean()))
 peak = float(np.percentile(te.images, 99.9))
 hl = ev.highlight_regions(te.images, tr); se = ev.shadow_edge_regions(tr, te.directions)

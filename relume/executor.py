@@ -137,7 +137,6 @@ class Executor(ABC):
 
     workers: int = 1
 
-    @abstractmethod
     def map(self, task: Task, items: Iterable, inputs: dict | None = None,
             chunksize: int = 8) -> Iterator:
         """``task(item, inputs)`` for every item, yielded in the order of ``items``.
@@ -145,7 +144,17 @@ class Executor(ABC):
         ``task`` must be a module-level function (process workers import it by name);
         ``inputs`` are read-only for the tasks; ``chunksize`` items travel to a process
         worker together. An exception of a task is raised here, at its item, and the tasks
-        not started yet are cancelled."""
+        not started yet are cancelled. One worker, or fewer than two items, run here in
+        this process (a pool would only cost its start)."""
+        items = list(items)
+        inputs = {} if inputs is None else inputs
+        if self.workers <= 1 or len(items) < 2:
+            return (task(item, inputs) for item in items)
+        return self._map_in_pool(task, items, inputs, chunksize)
+
+    @abstractmethod
+    def _map_in_pool(self, task: Task, items: list, inputs: dict, chunksize: int) -> Iterator:
+        """:meth:`map` over two or more items with two or more workers."""
 
     def close(self) -> None:
         """Release pools and temporary files (the executor can be used again afterwards)."""
@@ -163,10 +172,8 @@ class Executor(ABC):
 class SerialExecutor(Executor):
     """Every task in this process, one after the other."""
 
-    def map(self, task, items, inputs=None, chunksize=8):
-        inputs = {} if inputs is None else inputs
-        for item in items:
-            yield task(item, inputs)
+    def _map_in_pool(self, task, items, inputs, chunksize):
+        return (task(item, inputs) for item in items)
 
 
 def _in_worker_thread(task: Task, inputs: dict, item):
@@ -182,12 +189,7 @@ class ThreadExecutor(Executor):
         self.workers = max(int(workers), 1)
         self._pool = None
 
-    def map(self, task, items, inputs=None, chunksize=8):
-        items = list(items)
-        inputs = {} if inputs is None else inputs
-        if self.workers <= 1 or len(items) < 2:
-            yield from SerialExecutor().map(task, items, inputs)
-            return
+    def _map_in_pool(self, task, items, inputs, chunksize):
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
@@ -322,12 +324,7 @@ class ProcessExecutor(Executor):
     def __repr__(self) -> str:
         return f"ProcessExecutor(workers={self.workers}, start_method={self.start_method!r})"
 
-    def map(self, task, items, inputs=None, chunksize=8):
-        items = list(items)
-        inputs = {} if inputs is None else inputs
-        if self.workers <= 1 or len(items) < 2:
-            yield from SerialExecutor().map(task, items, inputs)
-            return
+    def _map_in_pool(self, task, items, inputs, chunksize):
         use_workqueue_layer()
         token = f"{os.getpid()}-{next(_TOKENS)}"
         if self.start_method == "fork":
