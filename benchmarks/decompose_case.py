@@ -13,11 +13,10 @@ import os
 os.makedirs('/tmp/exp', exist_ok=True)
 import sys, time, numpy as np, relume
 from relume.relight import fit
-from relume.pipeline import _prepared
 from relume.config import Config
 from relume.executor import executor_from_config
-from relume.sphere import barycentric_weights, triangulate
-from relume.synthesis import measured_blurred_shadows, reconstruct, blurred_shadow, _interpolate
+from relume.sphere import barycentric_weights
+from relume.synthesis import reconstruct, blurred_shadow, interpolate
 from relume import evaluate as ev
 case = sys.argv[1]
 d = f'/work/shared/data/synthrti/{case}/'
@@ -25,30 +24,29 @@ tr = relume.load(d + 'Dome'); te = relume.load(d + 'Test')
 cfg = Config()
 t0=time.time()
 with executor_from_config(cfg.execution, workers=2) as executor:
-    seg, maps = _prepared(tr, cfg, executor)
+    model = relume.fit(tr, 'superres', config=cfg, executor=executor)
+maps = model.maps
 print("prep", time.time()-t0, "trust", None if maps.flow_trust is None else float(maps.flow_trust.mean()))
 peak = float(np.percentile(te.images, 99.9))
 hl = ev.highlight_regions(te.images, tr); se = ev.shadow_edge_regions(tr, te.directions)
-sbar = measured_blurred_shadows(maps, cfg.synthesis.shadow_blur_neighbours)
-corners, weights = barycentric_weights(triangulate(maps.directions, False), te.directions)
+sbar = model.sbar_measured
+corners, weights = barycentric_weights(model.triangulation, te.directions)
 needed = sorted(set(int(k) for k in corners[weights > 1e-6].ravel()))
 n = tr.n
 comp = {}
 for k in needed:
     if k < n:
-        comp[k] = dict(Dr=seg.diffuse[k], Db=seg.diffuse[k], Hf=seg.highlight[k], Hb=seg.highlight[k]); continue
+        comp[k] = dict(Dr=model.diffuse[k], Db=model.diffuse[k], Hf=maps.highlight[k], Hb=maps.highlight[k]); continue
     tri, w = maps.triangle[k], maps.weights[k]
     keep = w > 1e-6; c = tri[keep]; ww = w[keep] / w[keep].sum()
     sk = blurred_shadow(maps, k, cfg.synthesis.shadow_blur_neighbours)
-    reco = reconstruct(maps.directions[k], tri, w, sk, sbar, seg.diffuse, maps.directions[:n])
-    comp[k] = dict(Dr=reco.image, Db=_interpolate(seg.diffuse, c, ww), Hf=np.asarray(maps.highlight[k]),
-                   Hb=_interpolate(seg.highlight, c, ww))
+    reco = reconstruct(maps.directions[k], tri, w, sk, sbar, model.diffuse, maps.directions[:n])
+    highlights = {int(j): maps.highlight[int(j)] for j in c}
+    comp[k] = dict(Dr=reco.image, Db=interpolate(model.diffuse, c, ww), Hf=np.asarray(maps.highlight[k]),
+                   Hb=interpolate(highlights, c, ww))
 def render(dk, hk):
-    out = np.zeros((te.n,) + tr.shape, np.float32)
-    for q, (idx, w) in enumerate(zip(corners, weights)):
-        for k, wk in zip(idx, w):
-            if wk > 1e-6: out[q] += np.float32(wk) * (comp[int(k)][dk] + comp[int(k)][hk])
-    return out
+    parts = {k: v[dk] + v[hk] for k, v in comp.items()}
+    return np.stack([interpolate(parts, idx, w) for idx, w in zip(corners, weights)])
 lin = fit(tr, 'linear').render(te.directions)
 f = lambda r: ' '.join(f"{r[k] if r[k] is not None else float('nan'):6.2f}" for k in ('psnr','psnr_highlights','psnr_shadow_edges'))
 print(f"{'linear':10s}", f(ev.score_method(lin, te, peak, hl, se, False)))

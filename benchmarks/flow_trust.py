@@ -46,27 +46,20 @@ def load_set(name: str):
 
 
 def predict_with_highlights(train, test, diffuse, maps) -> np.ndarray:
-    """Barycentric ``D`` plus the upsampled ``H`` at every dense corner of the test directions."""
+    """Barycentric ``D`` plus the upsampled ``H`` at every dense corner of the test directions,
+    blended on the dense triangulation (:func:`relume.synthesis.interpolate`)."""
     from relume.sphere import barycentric_weights, triangulate
-    from relume.synthesis import _interpolate
+    from relume.synthesis import interpolate
 
     corners, weights = barycentric_weights(triangulate(maps.directions, train.full_sphere),
                                            test.directions)
-    out = np.zeros((test.n,) + train.shape, np.float32)
-    for q, (idx, w) in enumerate(zip(corners, weights)):
-        for k, wk in zip(idx, w):
-            if wk <= 1e-6:
-                continue
-            k = int(k)
-            if k < train.n:
-                image = train.images[k]
-            else:
-                keep = maps.weights[k] > 1e-6
-                image = (_interpolate(diffuse, maps.triangle[k][keep],
-                                      maps.weights[k][keep] / maps.weights[k][keep].sum())
-                         + maps.highlight[k])
-            out[q] += np.float32(wk) * image
-    return out
+    images = {}
+    for k in sorted(set(int(k) for k in corners[weights > 1e-6].ravel())):
+        if k < train.n:
+            images[k] = train.images[k]
+        else:
+            images[k] = interpolate(diffuse, maps.triangle[k], maps.weights[k]) + maps.highlight[k]
+    return np.stack([interpolate(images, idx, w) for idx, w in zip(corners, weights)])
 
 
 def run_set(name: str, margins: list[float], workers: int, evidence: float, sigma: float

@@ -1,7 +1,7 @@
 """Profile of the synthesis stage of ``relume upsample`` (paper section 6), one process.
 
-Renders the 453x211, 230-light analytic capture, runs the pipeline up to the upsampled maps
-(``--levels 2``), then synthesises and writes every ``--every``-th synthesised direction under
+Renders the 453x211, 230-light analytic capture, fits the superres model (the upsampled maps,
+``--levels 2``), then synthesises and writes every ``--every``-th synthesised direction under
 cProfile and prints the seconds per image and the functions that take the time.
 
     python benchmarks/profile_synthesis.py [--priors] [--every 56] [--top 20]
@@ -20,10 +20,11 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
+    import relume
     from relume.config import Config
+    from relume.executor import executor_from_config
     from relume.imageio import write_image
-    from relume.pipeline import WorkFolder, _load_maps, _load_segmentation, upsample
-    from relume.synthesis import measured_blurred_shadows, synthesise
+    from relume.synthesis import synthesise
     from relume.synthetic import default_scene, dome_directions, render_field
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -35,14 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     folder = Path(tempfile.mkdtemp(prefix="relume-profile-"))
     try:
         config = Config().with_overrides({"levels": 2, "priors.enabled": args.priors})
-        upsample(field, folder / "dense", config, workers=2, stop_after="maps")
-        work = WorkFolder.for_output(folder / "dense")
-        seg, maps = _load_segmentation(work), _load_maps(work)
-        sbar = measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours)
+        with executor_from_config(config.execution, workers=2) as executor:
+            model = relume.fit(field, "superres", config=config, executor=executor)
+        maps, diffuse, sbar = model.maps, model.diffuse, model.sbar_measured
         targets = list(range(field.n, len(maps.directions), args.every))
 
         def one(k):
-            image, _ = synthesise(k, maps, seg.diffuse, sbar, config=config)
+            image, _ = synthesise(k, maps, diffuse, sbar, config=config)
             write_image(folder / f"sr_{k:05d}.exr", image, encoding="linear")
 
         one(targets[0])                                   # compile the kernels outside the profile

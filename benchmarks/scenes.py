@@ -86,7 +86,13 @@ def _run(name: str, train, test, methods, path: bool) -> dict:
     from relume.evaluate import evaluate
 
     start = time.perf_counter()
-    report = evaluate(train, test, methods, path=path)
+    # The light path is a curve across the dome: it passes close to some training lights (one
+    # direction is 0.16 deg from one), which is what a user's path does too, so it is scored
+    # with them and the overlap printed; the held-out sets must not overlap.
+    report = evaluate(train, test, methods, path=path, allow_overlap=path)
+    for near in report["test"]["overlap"]:
+        print(f"  {name}: test {near['test']} is {near['angle_deg']:.2f} deg from training "
+              f"light {near['train']}", file=sys.stderr)
     print(f"  {name}: {time.perf_counter() - start:.0f} s", file=sys.stderr)
     return report
 

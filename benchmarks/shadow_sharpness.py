@@ -40,15 +40,17 @@ def main(argv: list[str] | None = None) -> int:
     from relume.evaluate import PREDICTORS, highlight_regions, score_method, shadow_edge_regions
     from relume.metrics import linear_peak
     from relume.executor import executor_from_config
-    from relume.pipeline import _prepared, predict_superres
-    from relume.synthesis import measured_blurred_shadows, sharp_shadow_trust
+    import dataclasses
+
+    from relume.model import SuperresModel
+    from relume.synthesis import sharp_shadow_trust
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sets", default="path,Multi/Object2/material3,Multi/Object2/material7")
     parser.add_argument("--margins", default="1,1.5,2")
     args = parser.parse_args(argv)
-    # The maps are computed once per set without the check; each row then sets the trust map
-    # on those maps (the bench's superres reuses the prepared maps of the same configuration).
+    # The model is fitted once per set without the check; each row then renders with the
+    # trust map set on its maps.
     config = Config().with_overrides({"synthesis.sharp_shadow_check": False,
                                       "priors.enabled": False})
     print(f"{'set':<26}{'Sbar_k':<18}{'trust':>7}{'PSNR':>8}{'PSNR-se':>9}{'temporal':>10}{'s':>6}")
@@ -66,18 +68,20 @@ def main(argv: list[str] | None = None) -> int:
 
         row("linear", PREDICTORS["linear"](train, test.directions), "-")
         executor = executor_from_config(workers=2)
-        seg, maps = _prepared(train, config, executor)
-        sbar = measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours)
+        model = SuperresModel(config, executor).fit(train)
+        maps, sbar = model.maps, model.sbar_measured
         variants = [("blur (paper)", None), ("sharp", np.ones(maps.image_shape[:2], np.float32))]
         for margin in [float(b) for b in args.margins.split(",") if b]:
             start = time.perf_counter()
-            trust = sharp_shadow_trust(train.directions, seg.lit, seg.diffuse, sbar,
+            trust = sharp_shadow_trust(train.directions, maps.lit_all(range(train.n)),
+                                       model.diffuse, sbar,
                                        full_sphere=train.full_sphere, margin=margin,
                                        executor=executor)
             variants.append((f"trust b={margin:g}", trust, time.perf_counter() - start))
         for label, trust, *seconds in variants:
-            maps.shadow_trust = trust
-            images, _ = predict_superres(train, test.directions, config=config)
+            variant = SuperresModel(config, executor).set_fitted(
+                train, model.diffuse, dataclasses.replace(maps, shadow_trust=trust))
+            images = variant.render(test.directions)
             row(label, images, "-" if trust is None else f"{trust.mean():.2f}", *seconds)
     return 0
 

@@ -17,7 +17,8 @@ from relume.field import ReflectanceField  # noqa: E402
 
 __version__ = "0.1.0"
 
-__all__ = ["CaptureError", "ModelError", "ReflectanceField", "load", "save", "__version__"]
+__all__ = ["CaptureError", "ModelError", "ReflectanceField", "fit", "load", "load_model", "save",
+           "__version__"]
 
 
 def load(path, **options):
@@ -35,3 +36,21 @@ def save(field, path, **options):
     from relume.capture import save as _save
 
     return _save(field, path, **options)
+
+
+def fit(field, method="linear", **params):
+    """Fit a relighting model to a capture: ``relume.fit(field, "superres", config=...)``.
+
+    See :func:`relume.relight.fit` for the methods and their parameters.
+    """
+    from relume.relight import fit as _fit
+
+    return _fit(field, method, **params)
+
+
+def load_model(path, **options):
+    """Read a model folder written by ``relume fit`` or ``SuperresModel.save``; see
+    :func:`relume.model.load_model`."""
+    from relume.model import load_model as _load_model
+
+    return _load_model(path, **options)

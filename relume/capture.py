@@ -15,8 +15,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,11 +24,14 @@ import numpy as np
 
 from relume.errors import CaptureError, OptionError
 from relume.field import ReflectanceField
-from relume.imageio import (LINEAR_EXTENSIONS, READABLE_EXTENSIONS, WRITE_FORMATS, parse_encoding,
-                            read_image, write_image)
-from relume.outputs import check_output, output_error, writing
+from relume.imageio import (LINEAR_EXTENSIONS, READABLE_EXTENSIONS, WRITE_FORMATS, image_shape,
+                            parse_encoding, read_image, write_image)
+from relume.memory import WORKING_SET_FACTORS, check_fits
+from relume.outputs import (NEW, check_output, output_error, remove_if_empty, remove_path,
+                            replace_output, work_folder, writing)
 
 NORM_TOLERANCE = 0.01          # warn when |d| is off 1 by more than this
+MAX_SCALE = 4.0                # --scale: beyond 4x the images hold no more detail, only memory
 DUPLICATE_ANGLE_DEG = 0.01     # two lights closer than this are the same light
 SIDECAR = "relume.json"        # written beside saved RTI folders: encoding and metadata
 PS_DIRECTIONS = "light_directions.txt"
@@ -42,7 +43,7 @@ class LightEntry:
 
     filename: str
     direction: np.ndarray
-    line: int
+    line: int | None   # None for a light of a zarr store (no lines)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -100,7 +101,20 @@ def parse_lp(path: str | Path) -> list[LightEntry]:
         raise CaptureError(f"the count line says {count} lights but {len(entries)} light lines "
                            f"follow", path, count_line,
                            fix=f"set the first line to {len(entries)}, or add the missing lines")
+    _check_repeated_names(entries, path)
     return entries
+
+
+def _check_repeated_names(entries: list[LightEntry], path: Path) -> None:
+    """One image named on two lines would be one photograph under two directions."""
+    first_line: dict[str, LightEntry] = {}
+    for entry in entries:
+        earlier = first_line.setdefault(entry.filename.lower(), entry)
+        if earlier is not entry:
+            raise CaptureError(f"image {entry.filename!r} is named on line {earlier.line} and "
+                               f"again on line {entry.line}", path, entry.line,
+                               fix="each image belongs to one light: remove the repeated line or "
+                                   "correct its file name")
 
 
 def _parse_lp_line(text: str, path: Path, line: int) -> LightEntry:
@@ -108,9 +122,26 @@ def _parse_lp_line(text: str, path: Path, line: int) -> LightEntry:
     if match is None:
         raise CaptureError(f"expected 'filename x y z', found {text!r}", path, line,
                            fix="each light line is an image file name followed by three numbers")
+    _check_extra_columns(match["name"], text, path, line)
     values = [_parse_float(match[a], path, line, f"{a} component") for a in "xyz"]
     name = match["name"].strip().strip('"').replace("\\", "/")
     return LightEntry(name, np.array(values, dtype=np.float64), line)
+
+
+def _check_extra_columns(name: str, text: str, path: Path, line: int) -> None:
+    """A name that ends in numbers is a line with more than three numbers: an image file name
+    ends in its extension, so ``image04.jpg 0.788 0.1 0.2 0.5`` is a fifth column, not a file
+    called ``image04.jpg 0.788`` (which would later be "not found", and with --folder-order
+    silently shift every direction by one column)."""
+    tokens = name.split()
+    extra = 0
+    while extra < len(tokens) - 1 and re.fullmatch(_NUMBER, tokens[-1 - extra]):
+        extra += 1
+    if extra:
+        raise CaptureError(f"{3 + extra} numbers after the image name "
+                           f"{' '.join(tokens[:-extra])!r}, expected 3 (x y z): {text!r}",
+                           path, line, fix="each light line is 'filename x y z': remove the extra "
+                                           "column(s) from every line")
 
 
 def parse_vector_lines(path: Path, columns: int = 3) -> list[tuple[int, np.ndarray]]:
@@ -143,7 +174,7 @@ def validate_directions(entries: list[LightEntry], path: Path, full_sphere: bool
                                f"not finite", path, entry.line,
                                fix="give a direction vector towards the light")
         if abs(norm - 1.0) > NORM_TOLERANCE:
-            off_norm.append(entry.line)
+            off_norm.append(_where(entry))
         # an already-unit vector is kept bit-exact, so directions survive a round trip
         directions[i] = d if abs(norm - 1.0) < 1e-12 else d / norm
         if directions[i, 2] <= 0 and not full_sphere:
@@ -152,13 +183,18 @@ def validate_directions(entries: list[LightEntry], path: Path, full_sphere: bool
                                fix="check the sign convention (z towards the camera); for a light "
                                    "stage with lights on both hemispheres pass --full-sphere")
     if off_norm:
-        warnings.warn(f"{path}: {len(off_norm)} direction(s) are not unit length (lines "
+        warnings.warn(f"{path}: {len(off_norm)} direction(s) are not unit length ("
                       f"{_line_list(off_norm)}); they were normalised", stacklevel=3)
     _check_duplicates(directions, entries, path)
     return directions
 
 
-def _line_list(lines: list[int], most: int = 8) -> str:
+def _where(entry: LightEntry) -> str:
+    """Where a light was given: its line in a light file, or its name in a store."""
+    return f"line {entry.line}" if entry.line is not None else repr(entry.filename)
+
+
+def _line_list(lines: list, most: int = 8) -> str:
     text = ", ".join(str(n) for n in lines[:most])
     return text + (", ..." if len(lines) > most else "")
 
@@ -172,10 +208,63 @@ def _check_duplicates(directions: np.ndarray, entries: list[LightEntry], path: P
     pairs = sorted(cKDTree(directions).query_pairs(chord))
     if pairs:
         a, b = pairs[0]
-        raise CaptureError(f"lights {entries[a].filename!r} (line {entries[a].line}) and "
-                           f"{entries[b].filename!r} (line {entries[b].line}) have the same "
+        where = [f" ({_where(e)})" if e.line is not None else "" for e in (entries[a], entries[b])]
+        raise CaptureError(f"lights {entries[a].filename!r}{where[0]} and "
+                           f"{entries[b].filename!r}{where[1]} have the same "
                            f"direction", path, entries[b].line,
                            fix="remove the duplicate light, or correct its direction")
+
+
+_DRIVE = re.compile(r"^[A-Za-z]:")
+
+
+def validate_names(names: Iterable, path: str | Path | None = None,
+                   what: str = "stored name") -> list[str]:
+    """Image names that are data, not paths: each a non-empty relative path that stays inside
+    the folder it is written to (no absolute path, drive letter, ``..`` or ``.`` part, no empty
+    or hidden part, no backslash, no control character), and no name twice. Applied to the
+    names of zarr stores, ``field.json`` and model manifests before anything is read or written
+    (the names of a light file are only matched against the files of its folder).
+
+    Raises
+    ------
+    CaptureError
+        naming ``path``, the name and its position (1-based).
+    """
+    checked, seen = [], {}
+    for number, name in enumerate(names, start=1):
+        problem = _name_problem(name)
+        if problem is None and name in seen:
+            problem = f"repeats {what} {seen[name]}"
+        if problem is not None:
+            raise CaptureError(f"{what} {number} {name!r} {problem}", path,
+                               fix="names are file names relative to the capture folder (e.g. "
+                                   "'image01.exr' or 'Dome/image01.exr'); write the store again "
+                                   "with 'relume convert' from the original capture")
+        seen[name] = number
+        checked.append(name)
+    return checked
+
+
+def _name_problem(name) -> str | None:
+    if not isinstance(name, str):
+        return "is not text"
+    if not name:
+        return "is empty"
+    if any(ord(c) < 32 for c in name):
+        return "contains a control character"
+    if "\\" in name:
+        return "contains a backslash (a path separator on Windows)"
+    if name.startswith("/") or _DRIVE.match(name):
+        return "is an absolute path, which would be written outside the output folder"
+    parts = name.split("/")
+    if ".." in parts:
+        return "climbs out of the folder with '..', which would write outside the output folder"
+    if any(part in ("", ".") for part in parts):
+        return "has an empty or '.' part"
+    if any(part.startswith(".") for part in parts):
+        return "is a hidden name (starts with a dot), which loaders skip"
+    return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -216,7 +305,12 @@ def match_images(entries: list[LightEntry], folder: Path, light_file: Path,
         hit = by_path.get(name) or by_lower.get(name.lower())
         if hit is None:
             candidates = by_base.get(name.rsplit("/", 1)[-1].lower(), [])
-            hit = candidates[0] if len(candidates) == 1 else None
+            if len(candidates) > 1:
+                raise CaptureError(f"image {name!r} is ambiguous: its base name matches "
+                                   f"{', '.join(str(c.relative_to(folder)) for c in candidates)}",
+                                   light_file, entry.line,
+                                   fix="write the image's path relative to the light file")
+            hit = candidates[0] if candidates else None
         if hit is None:
             missing.append(entry)
         matched.append(hit)
@@ -228,7 +322,20 @@ def match_images(entries: list[LightEntry], folder: Path, light_file: Path,
         raise CaptureError(f"image {first.filename!r} not found in {folder}"
                            + (f" ({len(missing)} images missing in all)" if len(missing) > 1 else ""),
                            light_file, first.line, fix=hint)
+    _check_same_file(entries, matched, light_file)
     return matched  # type: ignore[return-value]
+
+
+def _check_same_file(entries: list[LightEntry], files: list[Path], light_file: Path) -> None:
+    """Two names (spelt differently, e.g. by case or folder) must not match one file."""
+    seen: dict[Path, LightEntry] = {}
+    for entry, file in zip(entries, files):
+        earlier = seen.setdefault(file, entry)
+        if earlier is not entry:
+            raise CaptureError(f"lines {earlier.line} ({earlier.filename!r}) and {entry.line} "
+                               f"({entry.filename!r}) both name the image {file.name}",
+                               light_file, entry.line,
+                               fix="each image belongs to one light: correct one of the names")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -243,10 +350,10 @@ def parse_crop(text: str | tuple | None) -> tuple[int, int, int, int] | None:
     try:
         x, y, w, h = (int(v) for v in values)
     except ValueError:
-        raise CaptureError(f"crop {text!r} is not X,Y,W,H in whole pixels",
+        raise CaptureError(f"--crop {text!r} is not X,Y,W,H in whole pixels",
                            fix="e.g. --crop 100,50,400,300") from None
     if min(x, y) < 0 or min(w, h) <= 0:
-        raise CaptureError(f"crop {text!r} needs X,Y >= 0 and W,H > 0", fix="e.g. --crop 100,50,400,300")
+        raise CaptureError(f"--crop {text!r} needs X,Y >= 0 and W,H > 0", fix="e.g. --crop 100,50,400,300")
     return x, y, w, h
 
 
@@ -256,7 +363,7 @@ def _crop_and_scale(image: np.ndarray, path: Path, crop, scale: float | None) ->
     if crop is not None:
         x, y, w, h = crop
         if x + w > image.shape[1] or y + h > image.shape[0]:
-            raise CaptureError(f"crop {x},{y},{w},{h} reaches outside the {image.shape[1]}x"
+            raise CaptureError(f"--crop {x},{y},{w},{h} reaches outside the {image.shape[1]}x"
                                f"{image.shape[0]} image", path,
                                fix="choose a rectangle inside the image")
         image = image[y:y + h, x:x + w]
@@ -269,19 +376,31 @@ def _crop_and_scale(image: np.ndarray, path: Path, crop, scale: float | None) ->
     return np.ascontiguousarray(image, dtype=np.float32)
 
 
+def check_scale(scale: float | None) -> None:
+    """``--scale`` must be a finite number in (0, MAX_SCALE]."""
+    if scale is None:
+        return
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or \
+            not (np.isfinite(scale) and 0 < scale <= MAX_SCALE):
+        raise OptionError(f"--scale {scale!r} must be a number in (0, {MAX_SCALE:g}] (e.g. "
+                          "--scale 0.5)")
+
+
 def read_images(paths: list[Path], encoding: str | None, crop=None, scale: float | None = None,
-                progress: bool = False) -> tuple[np.ndarray, dict]:
+                progress: bool = False, allow_corrupt: bool = False) -> tuple[np.ndarray, dict]:
     """Read and check all images of a capture into one ``(n, H, W, C)`` float32 array.
 
-    Every image must have the size and channel count of the first; NaN/Inf pixels are errors.
+    Every image must have the size and channel count of the first; NaN/Inf pixels are errors;
+    negative pixels of float images (EXR, HDR, float TIFF) are clamped to 0 with one warning that
+    counts them (radiance is never negative: they are the noise of a compressed file).
     EXIF orientation is applied to every image alike; the returned facts say how many were turned.
     """
-    if scale is not None and not (0 < scale <= 16):
-        raise CaptureError(f"scale {scale} must be in (0, 16]", fix="e.g. --scale 0.5")
+    check_scale(scale)
     stack = None
     facts = {"encodings": set(), "bit_depths": set(), "oriented": [], "notes": []}
+    negative = {}
     for i, path in enumerate(_progress(paths, progress, "reading images")):
-        image, info = read_image(path, encoding)
+        image, info = read_image(path, encoding, allow_corrupt=allow_corrupt)
         image = _crop_and_scale(image, path, crop, scale)
         if stack is None:
             stack = np.empty((len(paths),) + image.shape, dtype=np.float32)
@@ -294,6 +413,9 @@ def read_images(paths: list[Path], encoding: str | None, crop=None, scale: float
         if bad:
             raise CaptureError(f"image has {bad} NaN or Inf pixel values", path,
                                fix="repair or re-export the image")
+        if info.bit_depth == "float" and (below := int(np.count_nonzero(image < 0))):
+            negative[path.name] = below
+            np.maximum(image, 0, out=image)
         stack[i] = image
         facts["encodings"].add(info.encoding)
         facts["bit_depths"].add(info.bit_depth)
@@ -303,6 +425,11 @@ def read_images(paths: list[Path], encoding: str | None, crop=None, scale: float
     if facts["oriented"]:
         warnings.warn(f"EXIF orientation tags rotated {len(facts['oriented'])} image(s) "
                       f"(e.g. {facts['oriented'][0]}); all images are shown upright", stacklevel=3)
+    if negative:
+        first = next(iter(negative))
+        warnings.warn(f"{sum(negative.values())} negative pixel values in {len(negative)} "
+                      f"image(s) (e.g. {first}: {negative[first]}) were clamped to 0", stacklevel=3)
+        facts["notes"].append(f"{sum(negative.values())} negative pixel values clamped to 0")
     return stack, facts
 
 
@@ -324,7 +451,8 @@ def _progress(items: list, enabled: bool, label: str) -> Iterable:
 
 def load(path: str | Path, encoding: str | None = None, scale: float | None = None,
          crop: str | tuple | None = None, full_sphere: bool = False, folder_order: bool = False,
-         flip_y: bool = False, progress: bool = False) -> ReflectanceField:
+         flip_y: bool = False, progress: bool = False, allow_corrupt: bool = False,
+         memory_factor: float = WORKING_SET_FACTORS["load"]) -> ReflectanceField:
     """Load a capture as a :class:`ReflectanceField`.
 
     Parameters
@@ -340,14 +468,21 @@ def load(path: str | Path, encoding: str | None = None, scale: float | None = No
     flip_y : negate the y component of photometric-stereo light directions (for rigs whose
         y axis points down the image).
     progress : show a progress bar.
+    allow_corrupt : use JPEGs whose decoder reports corrupt data, with a warning (by default
+        they are errors).
+    memory_factor : the caller's working set as a multiple of the field's float32 size
+        (:data:`relume.memory.WORKING_SET_FACTORS`); before any image is decoded, a capture
+        whose working set would exceed the available memory is refused.
     """
     path = Path(path)
     if encoding is not None:
         parse_encoding(encoding)
+    check_scale(scale)
     if not path.exists():
         raise CaptureError("no such file or folder", path, fix="check the capture path")
     options = dict(encoding=encoding, scale=scale, crop=parse_crop(crop), full_sphere=full_sphere,
-                   folder_order=folder_order, progress=progress)
+                   folder_order=folder_order, progress=progress, allow_corrupt=allow_corrupt,
+                   memory_factor=memory_factor)
     try:
         return _load_existing(path, flip_y, options)
     except OSError as exc:  # a folder or file the user cannot read
@@ -357,7 +492,8 @@ def load(path: str | Path, encoding: str | None = None, scale: float | None = No
 
 def _load_existing(path: Path, flip_y: bool, options: dict) -> ReflectanceField:
     if _is_zarr_store(path):
-        return load_zarr(path)
+        return load_zarr(path, memory_factor=options["memory_factor"],
+                         full_sphere=options["full_sphere"])
     if path.is_file():
         if path.suffix.lower() != ".lp":
             raise CaptureError("not a light file", path,
@@ -390,17 +526,19 @@ def find_light_file(folder: Path) -> Path:
 
 
 def load_rti(light_file: Path, encoding=None, scale=None, crop=None, full_sphere=False,
-             folder_order=False, progress=False) -> ReflectanceField:
-    """Load an RTI capture described by an ``.lp`` light file."""
+             folder_order=False, progress=False, allow_corrupt=False,
+             memory_factor=WORKING_SET_FACTORS["load"]) -> ReflectanceField:
+    """Load an RTI capture described by an ``.lp`` light file (options as :func:`load`)."""
     folder = light_file.parent
     entries = parse_lp(light_file)
     directions = validate_directions(entries, light_file, full_sphere)
+    check_memory(entries, folder, light_file, folder_order, crop, scale, memory_factor)
     files = match_images(entries, folder, light_file, folder_order)
     sidecar = _read_sidecar(folder)
     if encoding is None and sidecar.get("encoding") and all(
             f.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff") for f in files):
         encoding = sidecar["encoding"]
-    images, facts = read_images(files, encoding, crop, scale, progress)
+    images, facts = read_images(files, encoding, crop, scale, progress, allow_corrupt)
     names = [f.relative_to(folder).as_posix() for f in files]
     mask = _read_mask(folder / "mask.png", images.shape[1:3], crop, scale)
     metadata = dict(sidecar.get("metadata", {}))
@@ -408,8 +546,29 @@ def load_rti(light_file: Path, encoding=None, scale=None, crop=None, full_sphere
     return ReflectanceField(images, directions, names, mask, metadata)
 
 
+def check_memory(entries: list[LightEntry], folder: Path, light_file: Path, folder_order: bool,
+                 crop, scale: float | None, factor: float) -> None:
+    """Refuse, before decoding, a capture whose working set would not fit in memory: estimated
+    from the light count and the first image's header (:mod:`relume.memory`)."""
+    try:
+        first = (image_files(folder)[:1] if folder_order else
+                 match_images(entries[:1], folder, light_file))
+    except CaptureError:  # reported with all the other names when the images are matched
+        return
+    shape = image_shape(first[0]) if first else None
+    if shape is None:
+        return
+    height, width, channels = shape
+    if crop is not None:
+        width, height = min(crop[2], width), min(crop[3], height)
+    if scale is not None:
+        width, height = max(1, round(width * scale)), max(1, round(height * scale))
+    check_fits(len(entries), height, width, channels, factor, light_file)
+
+
 def load_photometric_stereo(folder: Path, encoding=None, scale=None, crop=None, full_sphere=False,
-                            folder_order=False, progress=False, flip_y=False) -> ReflectanceField:
+                            folder_order=False, progress=False, flip_y=False, allow_corrupt=False,
+                            memory_factor=WORKING_SET_FACTORS["load"]) -> ReflectanceField:
     """Load a DiLiGenT-style folder: ``light_directions.txt``, optional ``light_intensities.txt``
     (per-light RGB scale, divided out), ``filenames.txt`` and ``mask.png``. Images default to
     linear encoding: photometric-stereo 16-bit images are radiometrically linear."""
@@ -434,8 +593,9 @@ def load_photometric_stereo(folder: Path, encoding=None, scale=None, crop=None, 
         entries = [LightEntry(f.relative_to(folder).as_posix(), v, n)
                    for f, (n, v) in zip(files, rows)]
     directions = validate_directions(entries, light_file, full_sphere)
+    check_memory(entries, folder, light_file, folder_order, crop, scale, memory_factor)
     files = match_images(entries, folder, light_file, folder_order)
-    images, facts = read_images(files, encoding or "linear", crop, scale, progress)
+    images, facts = read_images(files, encoding or "linear", crop, scale, progress, allow_corrupt)
     intensities = folder / "light_intensities.txt"
     if intensities.is_file():
         images = _divide_intensities(images, intensities)
@@ -506,10 +666,19 @@ def _is_zarr_store(path: Path) -> bool:
     return path.is_dir() and (path / "zarr.json").is_file()
 
 
-def load_zarr(path: Path, lazy: bool = False) -> ReflectanceField:
-    """Load a zarr v3 store written by :func:`save_zarr`; ``lazy`` keeps the images on disk."""
+def load_zarr(path: Path, lazy: bool = False,
+              memory_factor: float = WORKING_SET_FACTORS["load"],
+              full_sphere: bool = False) -> ReflectanceField:
+    """Load a zarr v3 store written by :func:`save_zarr`; ``lazy`` keeps the images on disk
+    (otherwise a store whose working set, ``memory_factor`` times its size, would not fit in
+    memory is refused before it is read).
+
+    The store's names and directions get the checks of a light file's (names that stay
+    inside a folder, unit directions above the horizon unless ``full_sphere``, no duplicates),
+    and its pixels those of image files (no NaN or Inf; not checked when ``lazy``)."""
+    path = Path(path)
     try:
-        return _read_zarr(path, lazy)
+        return _read_zarr(path, lazy, memory_factor, full_sphere)
     except CaptureError:
         raise
     except Exception as exc:  # a damaged store: zarr and its codecs raise many kinds of errors
@@ -517,7 +686,8 @@ def load_zarr(path: Path, lazy: bool = False) -> ReflectanceField:
                            fix="write it again with 'relume convert'") from exc
 
 
-def _read_zarr(path: Path, lazy: bool) -> ReflectanceField:
+def _read_zarr(path: Path, lazy: bool, memory_factor: float,
+               full_sphere: bool = False) -> ReflectanceField:
     import zarr
 
     root = zarr.open_group(str(path), mode="r")
@@ -525,12 +695,53 @@ def _read_zarr(path: Path, lazy: bool) -> ReflectanceField:
     if attrs.get("format") != ZARR_TAG:
         raise CaptureError("zarr store was not written by relume (no reflectance-field tag)", path,
                            fix="convert the capture with 'relume convert'")
+    names, directions = _store_lights(attrs, root["images"].shape, path / "zarr.json",
+                                      full_sphere)
+    if not lazy:
+        check_fits(*root["images"].shape, memory_factor, path)
     images = root["images"] if lazy else np.asarray(root["images"][...], dtype=np.float32)
+    if not lazy:
+        _check_finite_pixels(images, names, path)
     mask = np.asarray(root["mask"][...], dtype=bool) if "mask" in root else None
     metadata = dict(attrs.get("metadata", {}))
     metadata["source"] = str(path)
-    return ReflectanceField(images, np.asarray(attrs["directions"], dtype=np.float64),
-                            list(attrs["names"]), mask, metadata)
+    metadata["full_sphere"] = bool(full_sphere)
+    return ReflectanceField(images, directions, names, mask, metadata)
+
+
+def _store_lights(attrs: dict, shape: tuple, path: Path,
+                  full_sphere: bool) -> tuple[list[str], np.ndarray]:
+    """The names and directions of a store, checked as a light file's are: one per image,
+    names that stay inside a folder (:func:`validate_names`), directions by
+    :func:`validate_directions`."""
+    names, raw = attrs.get("names"), attrs.get("directions")
+    count = shape[0] if len(shape) == 4 else None
+    if count is None or not isinstance(names, list) or not isinstance(raw, list) or \
+            len(names) != count or len(raw) != count:
+        raise CaptureError(f"the store's images, names and directions do not match (images "
+                           f"{tuple(shape)}, {_length(names)} names, {_length(raw)} directions)",
+                           path, fix="write the store again with 'relume convert'")
+    names = validate_names(names, path)
+    try:
+        vectors = np.asarray(raw, dtype=np.float64).reshape(count, 3)
+    except (TypeError, ValueError):
+        raise CaptureError("the store's directions are not a list of x, y, z numbers", path,
+                           fix="write the store again with 'relume convert'") from None
+    entries = [LightEntry(name, vector, None) for name, vector in zip(names, vectors)]
+    return names, validate_directions(entries, path, full_sphere)
+
+
+def _length(value) -> str:
+    return str(len(value)) if isinstance(value, list) else "no list of"
+
+
+def _check_finite_pixels(images: np.ndarray, names: list[str], path: Path) -> None:
+    """NaN or Inf pixels of a store are an error naming the first image that has them."""
+    for name, image in zip(names, images):
+        bad = int(np.count_nonzero(~np.isfinite(image)))
+        if bad:
+            raise CaptureError(f"image {name!r} has {bad} NaN or Inf pixel values", path,
+                               fix="repair the source capture and write the store again")
 
 
 def save_zarr(field: ReflectanceField, path: Path, tile: int = 256) -> None:
@@ -571,6 +782,7 @@ def save(field: ReflectanceField, path: str | Path, format: str = "exr", encodin
     (:func:`relume.outputs.check_output`).
     """
     path = check_output(path, overwrite)
+    validate_names(field.names, what="image name")
     if format == "zarr":
         save_zarr(field, path)
         return path
@@ -610,59 +822,41 @@ def write_lp(path: Path, names: list[str], directions: np.ndarray) -> None:
 
 
 class atomic_directory:
-    """Context manager: yields a temporary folder beside ``path``; on success it replaces
-    ``path`` (an existing one is swapped out, then removed), on failure it is deleted. The
-    operating system's refusals to write are reported as an
-    :class:`~relume.errors.OutputError` naming ``path``."""
+    """Context manager: yields a new folder ``new`` inside the work folder of ``path``
+    (:func:`relume.outputs.work_folder`); on success its files are synced and it replaces
+    ``path`` (an existing one is kept in the work folder until the new one is in place,
+    :func:`relume.outputs.replace_output`), on failure it is deleted; either way the work
+    folder goes when nothing else is in it. The operating system's refusals to write are
+    reported as an :class:`~relume.errors.OutputError` naming ``path``."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        self.work = work_folder(self.path)
 
     def __enter__(self) -> Path:
+        self.tmp = self.work / NEW
         with writing(self.path):
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
+            self.work.mkdir(parents=True, exist_ok=True)
+            remove_path(self.tmp)  # left by a killed run
+            self.tmp.mkdir()
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            if isinstance(exc, OSError) and (error := output_error(exc, self.path)) is not None:
-                raise error from exc
-            return
         try:
-            os.chmod(self.tmp, 0o755)
-            replace_directory(self.tmp, self.path)
+            if exc_type is None:
+                with writing(self.path):
+                    os.chmod(self.tmp, 0o755)
+                    replace_output(self.tmp, self.path)
         finally:
-            shutil.rmtree(self.tmp, ignore_errors=True)
+            remove_path(self.tmp)
+            remove_if_empty(self.work)
+        if isinstance(exc, OSError) and (error := output_error(exc, self.path)) is not None:
+            raise error from exc
 
 
-def replace_directory(source: Path, destination: Path) -> None:
-    """Move the folder ``source`` to ``destination``; an existing ``destination`` (a folder,
-    empty or not, or a file) is first moved aside and removed only once the new one is in
-    place."""
-    source, destination = Path(source), Path(destination)
-    with writing(destination):
-        if not destination.exists():
-            os.replace(source, destination)
-            return
-        backup = destination.with_name(f".{destination.name}.replaced")
-        _remove(backup)
-        os.replace(destination, backup)
-        try:
-            os.replace(source, destination)
-        except OSError:
-            os.replace(backup, destination)
-            raise
-        _remove(backup)
-
-
-def _remove(path: Path) -> None:
-    """Delete a file or a folder tree, if it exists."""
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path, ignore_errors=True)
-    else:
-        path.unlink(missing_ok=True)
+#: Move a finished folder into place, keeping an existing one until then (an alias of
+#: :func:`relume.outputs.replace_output`).
+replace_directory = replace_output
 
 
 def convert(source: str | Path, destination: str | Path, format: str = "exr",

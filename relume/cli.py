@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import sys
 import traceback
 import warnings
@@ -19,12 +20,14 @@ from pathlib import Path
 import click
 import numpy as np
 
+from relume.demo import DEMO
 from relume.errors import OptionError, UserError
-from relume.outputs import check_output
+from relume.outputs import check_free_space, check_outputs
 
 EXIT_BUG = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what shells report when the reader of a pipe left
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -55,11 +58,23 @@ def handle_errors(command=None, *, interrupted: str = "interrupted: no file was 
         except KeyboardInterrupt:
             click.echo(f"\n{interrupted}", err=True)
             sys.exit(EXIT_INTERRUPTED)
+        except BrokenPipeError:
+            # The reader of our standard output went away (``relume info CAP | head -2``):
+            # nothing is wrong with the run, and nothing more can be printed to it.
+            _silence_stdout()
+            sys.exit(EXIT_BROKEN_PIPE)
         except Exception:
             click.echo(traceback.format_exc(), err=True, nl=False)
             click.echo(bug_report_line(), err=True)
             sys.exit(EXIT_BUG)
     return wrapper
+
+
+def _silence_stdout() -> None:
+    """Point standard output at /dev/null, so the interpreter's final flush of a closed pipe
+    does not print a second error."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
 
 
 def bug_report_line() -> str:
@@ -70,13 +85,30 @@ def bug_report_line() -> str:
             "it with the command you ran and this traceback.")
 
 
+def method_options(command):
+    """``--levels``, ``--no-priors`` and ``--config``: the configuration of the method and the
+    two overrides every command that fits it shares (``relume fit``, ``relume upsample``)."""
+    options = [
+        click.option("--levels", type=int, default=None,
+                     help="Subdivision rounds (overrides the configuration's levels; default 2)."),
+        click.option("--no-priors", is_flag=True,
+                     help="Without the image-based priors (section 6.2; priors.enabled false)."),
+        click.option("--config", "config_file", type=click.Path(), default=None,
+                     help="Configuration JSON (sections as in relume.config; missing keys keep "
+                          "the paper's defaults)."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
 def execution_options(command):
     """``--workers``, ``--executor`` and ``--start-method``: they override the configuration's
     ``execution`` section (:mod:`relume.executor`) and never change a result byte."""
     options = [
-        click.option("--workers", type=click.IntRange(min=0), default=None,
-                     help="Workers (default: the configuration's execution.workers; 0 = all "
-                          "cores)."),
+        click.option("--workers", type=click.IntRange(min=1), default=None,
+                     help="Workers, at least 1 (default: the configuration's execution.workers, "
+                          "all cores)."),
         click.option("--executor", "backend", type=click.Choice(["serial", "thread", "process"]),
                      default=None, help="Where tasks run (default: execution.backend, process)."),
         click.option("--start-method", type=click.Choice(["auto", "spawn", "fork", "forkserver"]),
@@ -114,17 +146,24 @@ def load_options(command):
                      help="Match images to lights by folder order instead of by name."),
         click.option("--flip-y", is_flag=True,
                      help="Negate y of photometric-stereo light directions."),
+        click.option("--allow-corrupt", is_flag=True,
+                     help="Use JPEGs whose decoder reports corrupt data (with a warning)."),
     ]
     for option in reversed(options):
         command = option(command)
     return command
 
 
-def _load(path, encoding, scale, crop, full_sphere, folder_order, flip_y, progress=True):
+def _load(path, encoding, scale, crop, full_sphere, folder_order, flip_y, allow_corrupt=False,
+          progress=True, command="load"):
+    """Load a capture with the shared options; ``command`` picks the working-set factor of the
+    memory estimate (:data:`relume.memory.WORKING_SET_FACTORS`)."""
     from relume.capture import load
+    from relume.memory import WORKING_SET_FACTORS
 
     return load(path, encoding=encoding, scale=scale, crop=crop, full_sphere=full_sphere,
-                folder_order=folder_order, flip_y=flip_y, progress=progress)
+                folder_order=folder_order, flip_y=flip_y, progress=progress,
+                allow_corrupt=allow_corrupt, memory_factor=WORKING_SET_FACTORS[command])
 
 
 def parse_vector(text: str, what: str = "--light") -> np.ndarray:
@@ -158,8 +197,8 @@ def info(capture, plot, overwrite, **load_kw):
     from relume.sphere import plot_directions
 
     if plot:
-        check_output(plot, overwrite, "file")
-    field = _load(capture, **load_kw)
+        check_outputs(files=[plot], inputs={"capture": capture}, overwrite=overwrite)
+    field = _load(capture, command="info", **load_kw)
     click.echo(describe_field(field))
     click.echo(ascii_direction_plot(field.directions))
     if plot:
@@ -233,14 +272,16 @@ def convert(source, destination, fmt, out_encoding, overwrite, **load_kw):
     """Convert a capture between RTI folders (EXR, 16-bit PNG, TIFF, JPEG) and zarr stores."""
     from relume.capture import save
 
-    check_output(destination, overwrite)
-    field = _load(source, **load_kw)
+    check_outputs(folders=[destination], inputs={"SOURCE": source}, overwrite=overwrite)
+    field = _load(source, command="convert", **load_kw)
+    check_free_space(destination, field_bytes(field, BYTES_PER_VALUE[fmt]),
+                     f"{field.n} images of {field.shape[1]}x{field.shape[0]} as {fmt}")
     save(field, destination, format=fmt, encoding=out_encoding, overwrite=overwrite, progress=True)
     click.echo(f"wrote {field.n} images to {destination} ({fmt})")
 
 
 @main.command()
-@click.argument("capture", type=click.Path())
+@click.argument("capture", metavar="MODEL|CAPTURE", type=click.Path())
 @load_options
 @click.option("--light", default="0,0,1", show_default=True, metavar="X,Y,Z",
               help="Light direction (or the centre of the area light).")
@@ -249,15 +290,19 @@ def convert(source, destination, fmt, out_encoding, overwrite, **load_kw):
 @click.option("--envmap", type=click.Path(), default=None, help="Lat-long HDR environment map.")
 @click.option("--rotate", type=float, default=0.0, metavar="DEG",
               help="Turn the environment map counter-clockwise about +z.")
-@click.option("--method", default="linear", show_default=True,
-              help="Relighting model: nearest, linear, ptm, hsh2, hsh3, rbf.")
+@click.option("--method", default=None,
+              help="Relighting model of a capture: nearest, linear (default), ptm, hsh2, hsh3, "
+                   "rbf, or superres (fitted on the fly; a MODEL is always superres).")
+@click.option("--config", "config_file", type=click.Path(), default=None,
+              help="Configuration JSON of --method superres (sections as in relume.config).")
 @click.option("--exposure", type=float, default=0.0, metavar="EV", help="Exposure in stops.")
 @click.option("-o", "--output", required=True, type=click.Path(), help="OUT.png, OUT.exr or OUT.jpg")
 @click.option("--overwrite", is_flag=True, help="Replace OUTPUT and its OUT.json if they exist.")
 @handle_errors
-def relight(capture, light, area_radius, envmap, rotate, method, exposure, output, overwrite,
-            **load_kw):
-    """Render CAPTURE under a point light, a disc area light or an environment map."""
+def relight(capture, light, area_radius, envmap, rotate, method, config_file, exposure, output,
+            overwrite, **load_kw):
+    """Render a MODEL (from 'relume fit') or a CAPTURE under a point light, a disc area light
+    or an environment map."""
     from relume import relight as relighting
     from relume.imageio import read_envmap, write_image
 
@@ -270,14 +315,18 @@ def relight(capture, light, area_radius, envmap, rotate, method, exposure, outpu
     if area_radius is not None and not 0 < area_radius <= 90:
         raise OptionError(f"--area-radius {area_radius} must be in (0, 90] degrees (e.g. "
                           "--area-radius 10)")
-    check_number("--exposure", exposure, "--exposure 1.5", -64, 64)
+    check_number("--exposure", exposure, "--exposure 1.5", -MAX_EXPOSURE_EV, MAX_EXPOSURE_EV)
     check_number("--rotate", rotate, "--rotate 90")
-    check_output(output, overwrite, "file")
-    check_output(Path(output).with_suffix(".json"), overwrite, "file")
+    rotate = math.fmod(rotate, 360.0) % 360.0
+    check_outputs(files=[output, Path(output).with_suffix(".json")],
+                  inputs={"capture": capture, "--envmap": envmap}, overwrite=overwrite)
     direction = parse_vector(light)
     environment = read_envmap(envmap) if envmap else None
-    field = _load(capture, **load_kw)
-    model = relighting.fit(field, method)
+    model, method, config = relight_model(capture, method, config_file, load_kw)
+    if environment is None and direction[2] <= 0 and not model.full_sphere:
+        raise OptionError(f"--light {light!r} is at or below the horizon (z <= 0), where the "
+                          "capture has no lights: the image would be black (e.g. --light "
+                          "0.3,0.2,0.93; a light stage's capture needs --full-sphere)")
     if environment is not None:
         image = relighting.render_envmap(model, environment, rotate_deg=rotate)
     elif area_radius is not None:
@@ -289,8 +338,122 @@ def relight(capture, light, area_radius, envmap, rotate, method, exposure, outpu
     _write_sidecar(output, {"command": "relight", "capture": str(capture), "method": method,
                             "light": direction.tolist(), "area_radius_deg": area_radius,
                             "envmap": envmap, "rotate_deg": rotate, "exposure_ev": exposure,
-                            "load": {k: v for k, v in load_kw.items()}})
+                            "load": {k: v for k, v in load_kw.items()}}, config)
     click.echo(f"wrote {output}")
+
+
+def relight_model(source, method: str | None, config_file, load_kw: dict):
+    """``(model, method, config)`` for ``relume relight``: a model folder is loaded (it is
+    superres); a capture is loaded and fitted with ``method`` (default linear; superres with
+    ``config_file``)."""
+    from relume import relight as relighting
+    from relume.config import Config
+    from relume.model import is_model, load_model
+
+    if is_model(source):
+        if method not in (None, "superres"):
+            raise OptionError(f"--method {method!r}: {source} is a superres model; relight a "
+                              "capture for other methods (e.g. --method linear CAPTURE)")
+        model = load_model(source)
+        return model, "superres", model.config
+    method = method or "linear"
+    if method != "superres" and config_file is not None:
+        raise OptionError("--config applies to --method superres only (e.g. --method superres "
+                          "--config config.json)")
+    config = Config.from_file(config_file) if config_file else Config()
+    if method not in relighting.METHODS:
+        relighting.fit(None, method)  # the OptionError naming the known methods
+    field = _load(source, command="relight", **load_kw)
+    if method == "superres":
+        return relighting.fit(field, "superres", config=config, progress=True), method, config
+    return relighting.fit(field, method), method, None
+
+
+@main.command()
+@click.argument("source", metavar="MODEL|CAPTURE", type=click.Path())
+@load_options
+@click.option("-o", "--output", required=True, type=click.Path(), help="The video (OUT.mp4).")
+@click.option("--elevation", type=float, default=30.0, show_default=True, metavar="DEG",
+              help="Elevation of the circling light above the horizon, in (0, 90].")
+@click.option("--frames", type=int, default=120, show_default=True,
+              help="Frames of one turn (azimuth 0..360).")
+@click.option("--method", default="superres", show_default=True,
+              help="Relighting method of a capture: superres, nearest, linear, ptm, hsh2, hsh3, "
+                   "rbf.")
+@click.option("--compare", default=None, metavar="METHOD",
+              help="A second method shown beside it, each panel labelled.")
+@click.option("--gif", is_flag=True, help="Also write a small preview OUT.gif.")
+@click.option("--config", "config_file", type=click.Path(), default=None,
+              help="Configuration JSON of superres (sections as in relume.config).")
+@click.option("--overwrite", is_flag=True, help="Replace OUTPUT (and OUT.gif) if they exist.")
+@handle_errors
+def sweep(source, output, elevation, frames, method, compare, gif, config_file, overwrite,
+          **load_kw):
+    """A video of a light circling the object at one elevation, optionally beside another
+    method."""
+    from relume.sweep import circle_directions, render_sweep, write_gif, write_video
+
+    if Path(output).suffix.lower() != ".mp4":
+        raise OptionError(f"-o {output!r} must end in .mp4 (e.g. -o sweep.mp4)")
+    check_number("--elevation", elevation, "--elevation 30")
+    if not 0 < elevation <= 90:
+        raise OptionError(f"--elevation {elevation} must be in (0, 90] degrees (e.g. "
+                          "--elevation 30)")
+    if frames < 2:
+        raise OptionError(f"--frames {frames} must be at least 2 (e.g. --frames 120)")
+    methods = [method] + ([compare] if compare else [])
+    for option, name in zip(("--method", "--compare"), methods):
+        check_sweep_method(option, name)
+    outputs = [Path(output)] + ([Path(output).with_suffix(".gif")] if gif else [])
+    check_outputs(files=outputs, inputs={"source": source, "--config": config_file},
+                  overwrite=overwrite)
+    models = sweep_models(source, methods, config_file, load_kw)
+    video = render_sweep(models, circle_directions(elevation, frames), progress=True)
+    write_video(video, output)
+    if gif:
+        write_gif(video, outputs[1])
+    click.echo("wrote " + " and ".join(str(p) for p in outputs))
+
+
+def check_sweep_method(option: str, name: str) -> None:
+    """A sweep's method must be one of :data:`relume.relight.METHODS`."""
+    from relume.relight import METHODS
+
+    if name not in METHODS:
+        raise OptionError(f"{option} {name!r}: unknown relighting method; known: "
+                          f"{', '.join(METHODS)} (e.g. {option} linear)")
+
+
+def sweep_models(source, methods: list[str], config_file, load_kw: dict) -> dict:
+    """The models of ``relume sweep`` by method: a model folder is the superres model (and its
+    measured images are what another method is fitted to); a capture is fitted with each
+    method (superres with the configuration of ``config_file``)."""
+    from relume import relight as relighting
+    from relume.config import Config
+    from relume.model import is_model, load_model
+
+    if is_model(source):
+        if methods[0] != "superres":
+            raise OptionError(f"--method {methods[0]!r}: {source} is a superres model; sweep a "
+                              "capture for other methods (e.g. --method linear CAPTURE)")
+        if config_file is not None:
+            raise OptionError(f"--config: {source} is a model, fitted with the configuration it "
+                              "keeps; give a capture to fit with another (e.g. relume sweep "
+                              "CAPTURE --config config.json)")
+        model = load_model(source)
+        field, models = model.measured_field(), {"superres": model}
+    else:
+        command = "upsample" if "superres" in methods else "relight"
+        field, models = _load(source, command=command, **load_kw), {}
+    config = Config.from_file(config_file) if config_file else Config()
+    for name in methods:
+        if name not in models:
+            params = {"config": config, "progress": True} if name == "superres" else {}
+            models[name] = relighting.fit(field, name, **params)
+    return models
+
+
+MAX_EXPOSURE_EV = 20.0  # 2**20: beyond it every pixel is black or white
 
 
 def check_number(option: str, value: float, example: str, low: float = -math.inf,
@@ -301,15 +464,16 @@ def check_number(option: str, value: float, example: str, low: float = -math.inf
         raise OptionError(f"{option} {value} must be a finite number{bounds} (e.g. {example})")
 
 
-def _write_sidecar(output: str | Path, settings: dict) -> None:
-    """The settings that produced ``output``, as JSON next to it (``OUT.json``)."""
+def _write_sidecar(output: str | Path, settings: dict, config=None) -> None:
+    """The settings that produced ``output``, as JSON next to it (``OUT.json``), with the
+    configuration of the method (the defaults when None)."""
     from relume.config import Config
     from relume.imageio import atomic_path
 
     path = Path(output).with_suffix(".json")
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps({**settings, "config": Config().to_dict()}, indent=2,
-                                  sort_keys=True) + "\n")
+        tmp.write_text(json.dumps({**settings, "config": (config or Config()).to_dict()},
+                                  indent=2, sort_keys=True) + "\n")
 
 
 @main.command()
@@ -325,26 +489,30 @@ def _write_sidecar(output: str | Path, settings: dict) -> None:
 @click.option("--json", "json_path", type=click.Path(), default=None, help="Write the results as JSON.")
 @click.option("--figures", type=click.Path(), default=None,
               help="Write an error-map figure (error_maps.png) into this folder.")
+@click.option("--allow-overlap", is_flag=True,
+              help="Score test directions within 0.5 deg of a training direction (reported).")
 @click.option("--overwrite", is_flag=True, help="Replace the --json file and the figure if they exist.")
 @handle_errors
-def evaluate(capture, test_capture, holdout, methods, is_path, json_path, figures, overwrite,
-             **load_kw):
+def evaluate(capture, test_capture, holdout, methods, is_path, json_path, figures, allow_overlap,
+             overwrite, **load_kw):
     """Fit methods on CAPTURE and measure them on held-out light directions."""
     from relume import evaluate as bench
 
     names = bench.parse_methods(methods)
     if (test_capture is None) == (holdout is None):
         raise OptionError("give exactly one of --test TESTCAPTURE or --holdout K (e.g. --holdout 4)")
-    if json_path:
-        check_output(json_path, overwrite, "file")
-    if figures:
-        check_output(Path(figures) / bench.ERROR_FIGURE, overwrite, "file")
-    field = _load(capture, **load_kw)
+    check_outputs(files=[json_path, Path(figures) / bench.ERROR_FIGURE if figures else None],
+                  inputs={"capture": capture, "--test": test_capture}, overwrite=overwrite)
+    if holdout is not None and holdout < 2:
+        raise OptionError(f"--holdout {holdout}: holding out every K-th light needs K >= 2 "
+                          "(e.g. --holdout 4)")
+    field = _load(capture, command="evaluate", **load_kw)
     if holdout is not None:
         train, test = field.holdout(holdout)
     else:
-        train, test = field, _load(test_capture, **load_kw)
-    report = bench.evaluate(train, test, names, path=is_path, figures=figures, progress=True)
+        train, test = field, _load(test_capture, command="evaluate", **load_kw)
+    report = bench.evaluate(train, test, names, path=is_path, figures=figures, progress=True,
+                            allow_overlap=allow_overlap)
     click.echo(f"{train.n} training lights, {test.n} test lights")
     click.echo(bench.format_table(report))
     if json_path:
@@ -378,9 +546,11 @@ def segment(capture, output, config_file, workers, backend, start_method, overwr
     from relume.maps import describe, write_segmentation
     from relume.segmentation import segment_field
 
-    check_output(output, overwrite)
+    check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
+                  overwrite=overwrite)
     config = Config.from_file(config_file) if config_file else Config()
-    field = _load(capture, **load_kw)
+    field = _load(capture, command="segment", **load_kw)
+    check_free_space(output, segmentation_bytes(field), f"the maps of {field.n} images")
     ends = parse_strip(strip, field.n) if strip else None
     start = time.perf_counter()
     with executor_for(config, workers, backend, start_method) as executor:
@@ -392,6 +562,26 @@ def segment(capture, output, config_file, workers, backend, start_method, overwr
                f"maps.zarr, montage.png)")
     if ends is not None:
         write_edge_strip(field, seg, ends, strip_levels, Path(output) / "strip.png", config)
+
+
+#: Bytes per pixel value of each output format (uncompressed; compressed formats take less).
+BYTES_PER_VALUE = {"exr": 4, "tiff": 4, "zarr": 4, "png16": 2, "jpg": 1}
+
+
+def field_bytes(field, bytes_per_value: int, count: int | None = None) -> int:
+    """The uncompressed size of ``count`` images (default all) of ``field`` at
+    ``bytes_per_value``, plus 4 KiB of headers each: an upper estimate for the free-space
+    check (:func:`relume.outputs.check_free_space`)."""
+    h, w, c = field.shape
+    count = field.n if count is None else count
+    return count * (h * w * c * bytes_per_value + 4096)
+
+
+def segmentation_bytes(field) -> int:
+    """An upper estimate of what ``relume segment`` writes: per light a diffuse and a highlight
+    EXR, two 8-bit masks, and the same again in ``maps.zarr``."""
+    h, w, c = field.shape
+    return 2 * field.n * (h * w * (2 * 4 * c + 2) + 4 * 4096)
 
 
 def parse_strip(text: str, n: int) -> tuple[int, int]:
@@ -427,20 +617,46 @@ def write_edge_strip(field, seg, ends: tuple[int, int], levels: int, path: Path,
     click.echo(f"wrote {path}")
 
 
-@main.command()
+@main.command("fit")
 @click.argument("capture", type=click.Path())
 @load_options
 @click.option("-o", "--output", required=True, type=click.Path(),
+              help="The model folder to write (model.json and data.zarr).")
+@method_options
+@click.option("--overwrite", is_flag=True,
+              help="Replace OUTPUT if it exists (an empty folder needs no --overwrite).")
+@execution_options
+@handle_errors
+def fit_command(capture, output, levels, no_priors, config_file, overwrite, workers, backend,
+                start_method, **load_kw):
+    """Fit the superresolution model to CAPTURE (paper sections 4-5) and write it to a folder
+    that 'relume relight MODEL' renders at any light."""
+    from relume.config import Config
+    from relume.model import fit_superres
+    from relume.outputs import check_outputs
+
+    check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
+                  overwrite=overwrite)
+    if levels is not None and not 0 <= levels <= 4:
+        raise OptionError(f"--levels {levels} must be between 0 and 4 (e.g. --levels 2)")
+    config = Config.from_file(config_file) if config_file else Config()
+    config = config.with_overrides(upsample_overrides(levels, no_priors, None))
+    field = _load(capture, **load_kw)
+    with executor_for(config, workers, backend, start_method) as executor:
+        model = fit_superres(field, config, executor, progress=True)
+    model.save(output, overwrite=overwrite)
+    click.echo(f"wrote {output} ({model.n_measured} measured + "
+               f"{model.k - model.n_measured} dense directions)")
+
+
+@main.command()
+@click.argument("capture", metavar="MODEL|CAPTURE", type=click.Path())
+@load_options
+@click.option("-o", "--output", required=True, type=click.Path(),
               help="The dense capture to write (a folder, or a .zarr store with --format zarr).")
-@click.option("--levels", type=int, default=None,
-              help="Subdivision rounds (overrides the configuration's levels; default 2).")
-@click.option("--no-priors", is_flag=True,
-              help="Skip the image-based priors (section 6.2; sets priors.enabled to false).")
+@method_options
 @click.option("--format", "fmt", type=click.Choice(["exr", "png16", "zarr"]), default=None,
               help="Output format (overrides the configuration's output.format; default exr).")
-@click.option("--config", "config_file", type=click.Path(), default=None,
-              help="Configuration JSON (sections as in relume.config; missing keys keep the "
-                   "paper's defaults).")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of the same inputs.")
 @click.option("--overwrite", is_flag=True,
               help="Replace OUTPUT if it exists (an empty folder needs no --overwrite).")
@@ -449,19 +665,29 @@ def write_edge_strip(field, seg, ends: tuple[int, int], levels: int, path: Path,
                            "from the finished stages")
 def upsample(capture, output, levels, no_priors, fmt, config_file, resume, overwrite, workers,
              backend, start_method, **load_kw):
-    """Upsample CAPTURE to a dense reflectance field (paper sections 4-6)."""
+    """Upsample CAPTURE (or a MODEL from 'relume fit') to a dense reflectance field (paper
+    sections 4-6)."""
     from relume.config import Config
-    from relume.pipeline import upsample as run
+    from relume.model import is_model, load_model
+    from relume.pipeline import disk_estimate, upsample as run
 
-    check_output(output, overwrite)
+    check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
+                  overwrite=overwrite)
     if levels is not None and not 0 <= levels <= 4:
         raise OptionError(f"--levels {levels} must be between 0 and 4 (e.g. --levels 2)")
-    config = Config.from_file(config_file) if config_file else Config()
+    model = load_model(capture) if is_model(capture) else None
+    config = Config.from_file(config_file) if config_file else \
+        (model.config if model is not None else Config())
     config = config.with_overrides(upsample_overrides(levels, no_priors, fmt))
-    field = _load(capture, **load_kw)
+    if model is not None:   # a fitted model: only the synthesis is left to do
+        model = model.with_config(config)
+        field = model.measured_field()
+    else:
+        field = _load(capture, command="upsample", **load_kw)
+    check_free_space(output, *disk_estimate(field, config))
     with executor_for(config, workers, backend, start_method) as executor:
         run(field, output, config, resume=resume, overwrite=overwrite, progress=True,
-            echo=lambda line: click.echo(line, err=True), executor=executor)
+            echo=lambda line: click.echo(line, err=True), executor=executor, model=model)
     click.echo(f"wrote {output}")
 
 
@@ -479,33 +705,41 @@ def upsample_overrides(levels: int | None, no_priors: bool, fmt: str | None) -> 
 
 @main.command()
 @click.option("-o", "--output", default="out/demo", show_default=True, type=click.Path())
-@click.option("--lights", type=click.IntRange(min=16), default=120, show_default=True,
-              help="Sparse training lights.")
-@click.option("--test-lights", type=click.IntRange(min=1), default=30, show_default=True,
-              help="Held-out lights.")
-@click.option("--size", default="256x192", show_default=True, help="Image size WxH.")
+@click.option("--lights", type=click.IntRange(min=16), default=None,
+              help=f"Sparse training lights (default {DEMO.lights}).")
+@click.option("--test-lights", type=click.IntRange(min=1), default=None,
+              help=f"Held-out lights (default {DEMO.test_lights}).")
+@click.option("--size", default=None, help=f"Image size WxH (default {DEMO.width}x{DEMO.height}).")
+@click.option("--levels", type=click.IntRange(0, 4), default=None,
+              help=f"Subdivision rounds of superres (default {DEMO.levels}).")
+@click.option("--frames", type=click.IntRange(min=2), default=None,
+              help=f"Frames of the sweep (default {DEMO.sweep_frames}).")
 @click.option("--overwrite", is_flag=True,
               help="Write into OUTPUT even if it holds files (an empty folder needs no --overwrite).")
 @handle_errors
-def demo(output, lights, test_lights, size, overwrite):
-    """Render the built-in synthetic scene, run the bench, write a figure and the table."""
+def demo(output, lights, test_lights, size, levels, frames, overwrite):
+    """Render the built-in synthetic scene, fit superres beside linear and RBF, write the
+    comparison figure, the sweep video and the table."""
     from relume.demo import run_demo
 
-    width, height = parse_size(size)
-    check_output(output, overwrite)
-    run_demo(Path(output), lights=lights, test_lights=test_lights, width=width, height=height,
-             echo=click.echo)
+    overrides = {"lights": lights, "test_lights": test_lights, "levels": levels,
+                 "sweep_frames": frames}
+    if size is not None:
+        overrides["width"], overrides["height"] = parse_size(size)
+    check_outputs(folders=[output], overwrite=overwrite)
+    run_demo(Path(output), echo=click.echo,
+             **{key: value for key, value in overrides.items() if value is not None})
 
 
-def parse_size(text: str, smallest: int = 8) -> tuple[int, int]:
-    """``"WxH"`` to (width, height) in pixels, each at least ``smallest``."""
+def parse_size(text: str, smallest: int = 16, largest: int = 4096) -> tuple[int, int]:
+    """``"WxH"`` to (width, height) in pixels, each in [smallest, largest]."""
     try:
         width, height = (int(v) for v in text.lower().split("x"))
     except ValueError:
         width = height = 0
-    if min(width, height) < smallest:
-        raise OptionError(f"--size {text!r} must be WxH with W and H at least {smallest} pixels "
-                          "(e.g. --size 256x192)")
+    if not (smallest <= min(width, height) and max(width, height) <= largest):
+        raise OptionError(f"--size {text!r} must be WxH with W and H from {smallest} to {largest} "
+                          "pixels (e.g. --size 256x192)")
     return width, height
 
 

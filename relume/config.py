@@ -555,6 +555,11 @@ class ExecutionConfig(Section):
     workers : workers of that executor (count); 0 means all cores.
     start_method : how worker processes start: ``"auto"``, ``"spawn"``, ``"fork"`` or
         ``"forkserver"``.
+    cache_images : synthesised images a :class:`relume.model.SuperresModel` keeps for the next
+        frames (count; least recently used dropped first; 0 keeps none). A runtime setting
+        like the others here: every image depends only on its own direction, so the cache
+        changes the speed and the memory (about ``H W C 4`` bytes an image: 256 images of
+        453x211 RGB are 290 MB), never a result byte.
     """
 
     key: ClassVar[str] = "execution"
@@ -562,6 +567,7 @@ class ExecutionConfig(Section):
     backend: str = setting("process", choices=("serial", "thread", "process"))
     workers: int = setting(0, 0)
     start_method: str = setting("auto", choices=("auto", "spawn", "fork", "forkserver"))
+    cache_images: int = setting(256, 0)
 
 
 # ---------------------------------------------------------------------------------------------

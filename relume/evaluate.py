@@ -48,6 +48,7 @@ PROTOCOL_F_LIT = 0.75               # shadow edges: corners' max / min above 1 /
 PROTOCOL_SHADOW_EDGE_DILATION_PX = 3
 LUMINANCE_EPSILON = 1e-4   # keeps max/min finite on black pixels
 MIN_IMAGE_SIDE = 7         # SSIM's 7x7 window (scikit-image's default) must fit in the image
+OVERLAP_DEG = 0.5          # a test direction this close to a training one measures nothing new
 ERROR_FIGURE = "error_maps.png"   # written into the ``figures`` folder
 
 Predictor = Callable[[ReflectanceField, np.ndarray], np.ndarray]
@@ -66,13 +67,23 @@ def predict_classic(method: str) -> Predictor:
 
 def predict_superres(priors: bool) -> Predictor:
     """The superresolution field (paper sections 4-6) with the default configuration, with or
-    without image-based priors."""
-    def predict(train: ReflectanceField, directions: np.ndarray):
-        from relume.config import DEFAULTS
-        from relume.pipeline import predict_superres as run
+    without image-based priors: a :class:`relume.model.SuperresModel`.
 
-        return run(train, directions, DEFAULTS.with_overrides({"priors.enabled": priors}))
+    ``fits`` (a dictionary :func:`evaluate` keeps for one training field) holds the fitted
+    models by :func:`relume.model.fit_key`, so superres and superres-nopriors, which share
+    the segmentation and the maps, fit once."""
+    def predict(train: ReflectanceField, directions: np.ndarray, fits: dict | None = None):
+        from relume.config import DEFAULTS
+        from relume.model import fit_key, fit_superres
+
+        config = DEFAULTS.with_overrides({"priors.enabled": priors})
+        fits = {} if fits is None else fits
+        key = fit_key(train, config)
+        model = fits[key].with_config(config) if key in fits else fit_superres(train, config)
+        fits[key] = model
+        return model.predict(directions)
     predict.__name__ = "predict_superres" + ("" if priors else "_nopriors")
+    predict.shares_fits = True
     return predict
 
 
@@ -157,11 +168,18 @@ def score_method(predicted: np.ndarray, test: ReflectanceField, peak: float,
 
 def evaluate(train: ReflectanceField, test: ReflectanceField, methods: list[str] | str = CLASSIC_METHODS,
              path: bool = False, figures: str | Path | None = None,
-             progress: bool = False) -> dict:
+             progress: bool = False, allow_overlap: bool = False,
+             models: dict | None = None) -> dict:
     """Fit every method on ``train``, render the directions of ``test``, and score them.
 
     Returns the bench's JSON-ready dictionary ``{"methods": {name: {...}}, "test": {...}}``; with
-    ``figures`` an error-map figure is written into that folder.
+    ``figures`` an error-map figure is written into that folder. Test directions within
+    ``OVERLAP_DEG`` of a training direction (judged by direction, not by name: ``Dome/`` and
+    ``Test/`` folders reuse names) would score the methods on what they were given; they are
+    refused unless ``allow_overlap``, then reported with a warning and in
+    ``report["test"]["overlap"]``. ``models`` maps method names to models already fitted on
+    ``train`` (e.g. superres under a configuration of the caller's): those are scored as given,
+    not fitted again, and their ``seconds`` are rendering time only.
     """
     methods = parse_methods(methods)
     if train.shape != test.shape:
@@ -174,13 +192,32 @@ def evaluate(train: ReflectanceField, test: ReflectanceField, methods: list[str]
         raise CaptureError(f"the images are {test.shape[1]}x{test.shape[0]}: the bench's SSIM "
                            f"needs at least {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} pixels",
                            test.metadata.get("source"), fix="use a larger --crop or --scale")
+    overlap = overlapping_directions(train, test)
+    if overlap and not allow_overlap:
+        raise CaptureError(f"{len(overlap)} of {test.n} test directions lie within {OVERLAP_DEG:g} "
+                           f"deg of a training direction ({_describe_overlap(overlap)}): the "
+                           "test would score what the methods were given",
+                           test.metadata.get("source"),
+                           fix="use test lights that are not in the training capture, or pass "
+                               "--allow-overlap (allow_overlap=True) to score them anyway")
+    if overlap:
+        import warnings
+
+        warnings.warn(f"{len(overlap)} of {test.n} test directions lie within {OVERLAP_DEG:g} deg "
+                      f"of a training direction ({_describe_overlap(overlap)})", stacklevel=2)
     peak = metrics.linear_peak(test.images)
     highlights = highlight_regions(test.images, train)
     shadow_edges = shadow_edge_regions(train, test.directions)
-    results, predictions = {}, {}
+    results, predictions, fits = {}, {}, {}
     for name in _iterate(methods, progress):
         start = time.perf_counter()
-        predicted = PREDICTORS[name](train, test.directions)
+        predictor = PREDICTORS[name]
+        if models and name in models:
+            predicted = predict_fitted(models[name], test.directions)
+        elif getattr(predictor, "shares_fits", False):
+            predicted = predictor(train, test.directions, fits=fits)
+        else:
+            predicted = predictor(train, test.directions)
         extra = {}
         if isinstance(predicted, tuple):  # (images, facts about the prediction)
             predicted, extra = predicted
@@ -191,13 +228,40 @@ def evaluate(train: ReflectanceField, test: ReflectanceField, methods: list[str]
         predictions[name] = predicted
     report = {
         "methods": results,
-        "test": {"count": test.n, "train_count": train.n, "linear_peak": peak,
+        "test": {"count": test.n, "train_count": train.n, "linear_peak": peak, "overlap": overlap,
                  "highlight_pixels": int(highlights.sum()), "shadow_edge_pixels": int(shadow_edges.sum()),
                  "names": test.names},
     }
     if figures is not None:
         write_error_figure(Path(figures) / ERROR_FIGURE, test, predictions, results)
     return report
+
+
+def predict_fitted(model, directions: np.ndarray):
+    """A fitted model's images at ``directions``, with its facts when it reports them
+    (:meth:`relume.model.SuperresModel.predict`)."""
+    if hasattr(model, "predict"):
+        return model.predict(directions)
+    return model.render(np.asarray(directions, dtype=np.float64).reshape(-1, 3))
+
+
+def overlapping_directions(train: ReflectanceField, test: ReflectanceField,
+                           limit_deg: float = OVERLAP_DEG) -> list[dict]:
+    """Test directions within ``limit_deg`` of their nearest training direction:
+    ``{"test", "train", "angle_deg"}`` (names and the angle), nearest first."""
+    from relume.sphere import nearest_directions
+
+    angle, nearest = nearest_directions(train.directions, test.directions, 1)
+    angle_deg = np.degrees(np.asarray(angle).reshape(test.n))
+    nearest = np.asarray(nearest).reshape(test.n)
+    close = np.flatnonzero(angle_deg < limit_deg)
+    return [{"test": test.names[i], "train": train.names[nearest[i]],
+             "angle_deg": float(angle_deg[i])} for i in close[np.argsort(angle_deg[close])]]
+
+
+def _describe_overlap(overlap: list[dict]) -> str:
+    first = overlap[0]
+    return f"e.g. {first['test']!r} is {first['angle_deg']:.2f} deg from {first['train']!r}"
 
 
 def _iterate(methods: list[str], progress: bool):

@@ -15,6 +15,8 @@ import numpy as np
 
 from relume.errors import OptionError
 
+MIN_HOLDOUT_LIGHTS = 3   # a holdout split needs this many training and this many test lights
+
 
 @dataclass
 class ReflectanceField:
@@ -85,10 +87,17 @@ class ReflectanceField:
     def holdout(self, every: int) -> tuple["ReflectanceField", "ReflectanceField"]:
         """Split into (training, held-out): lights with 0-based index ``i % every == 0``
         are held out (METHOD.md, "Evaluation protocol")."""
-        if every < 2:
-            raise OptionError(f"--holdout {every}: holding out every K-th light needs K >= 2 "
-                              "(e.g. --holdout 4)")
+        if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 2:
+            raise OptionError(f"--holdout {every!r}: holding out every K-th light needs a whole "
+                              "K >= 2 (e.g. --holdout 4)")
         index = np.arange(self.n)
         test = index[index % every == 0]
         train = index[index % every != 0]
+        if min(len(test), len(train)) < MIN_HOLDOUT_LIGHTS:
+            largest = (self.n - 1) // (MIN_HOLDOUT_LIGHTS - 1)  # ceil(n / K) >= 3
+            fix = (f"e.g. --holdout {min(4, largest)}; at most {largest} for this capture"
+                   if largest >= 2 else "give a separate --test capture")
+            raise OptionError(f"--holdout {every} on {self.n} lights leaves {len(train)} training "
+                              f"and {len(test)} test lights; each needs at least "
+                              f"{MIN_HOLDOUT_LIGHTS} ({fix})")
         return self.subset(train), self.subset(test)

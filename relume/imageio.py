@@ -4,8 +4,9 @@ Internally every pixel is linear float32 (METHOD.md, "Data model"). 8- and 16-bi
 sRGB-encoded unless told otherwise (``encoding="linear"`` or ``"gamma:2.2"``); OpenEXR,
 Radiance HDR and floating-point TIFF are linear.
 
-Readers: OpenCV for JPEG, PNG (8 and 16 bit: PIL would reduce 16-bit PNG to 8 bit) and Radiance
-``.hdr``; tifffile for TIFF (8/16-bit and float); the ``OpenEXR`` package for EXR (every standard
+Readers: simplejpeg (libjpeg-turbo in strict mode) for JPEG, because OpenCV hides libjpeg's
+warnings about corrupt scan data and returns garbage pixels; OpenCV for PNG (8 and 16 bit: PIL
+would reduce 16-bit PNG to 8 bit), CMYK JPEG and Radiance ``.hdr``; tifffile for TIFF (8/16-bit and float); the ``OpenEXR`` package for EXR (every standard
 compression, DWAB included). Pillow only reads the EXIF orientation tag and the embedded colour
 profile, so that orientation is applied the same way for every image and non-sRGB profiles are
 reported instead of being silently misread.
@@ -25,7 +26,8 @@ import numpy as np
 
 from relume.color import linear_to_srgb, srgb_to_linear
 from relume.errors import CaptureError
-from relume.outputs import output_error, writing
+from relume.outputs import (output_error, remove_if_empty, sync_file, sync_folder, work_folder,
+                            writing)
 
 READABLE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr", ".hdr")
 LINEAR_EXTENSIONS = (".exr", ".hdr")
@@ -92,7 +94,8 @@ class ImageInfo:
     notes: list[str] = field(default_factory=list)
 
 
-def read_image(path: str | Path, encoding: str | None = None) -> tuple[np.ndarray, ImageInfo]:
+def read_image(path: str | Path, encoding: str | None = None,
+               allow_corrupt: bool = False) -> tuple[np.ndarray, ImageInfo]:
     """Read one image file as linear float32 ``(H, W, C)``.
 
     Parameters
@@ -100,10 +103,13 @@ def read_image(path: str | Path, encoding: str | None = None) -> tuple[np.ndarra
     path : path of a JPEG, PNG, TIFF, OpenEXR or Radiance HDR file.
     encoding : encoding of 8/16-bit files (``srgb`` when None). Ignored for float files,
         which are linear by definition.
+    allow_corrupt : decode a JPEG whose decoder reports corrupt data anyway, with a warning
+        (``--allow-corrupt``); by default it is an error.
 
     Raises
     ------
-    CaptureError naming the file when it is missing or cannot be decoded.
+    CaptureError naming the file when it is missing, cannot be decoded, or (JPEG) its decoder
+    reports corrupt data.
     """
     path = Path(path)
     if not path.is_file():
@@ -115,6 +121,8 @@ def read_image(path: str | Path, encoding: str | None = None) -> tuple[np.ndarra
             raw, depth = _read_exr(path), "float"
         elif suffix in (".tif", ".tiff"):
             raw, depth = _read_tiff(path)
+        elif suffix in (".jpg", ".jpeg"):
+            raw, depth = _read_jpeg(path, allow_corrupt)
         else:
             raw, depth = _read_with_opencv(path)
     except CaptureError:
@@ -131,6 +139,11 @@ def read_image(path: str | Path, encoding: str | None = None) -> tuple[np.ndarra
     elif raw.shape[2] == 2:
         raw = raw[..., :1]
         info.notes.append("alpha channel ignored")
+    if depth == "16" and raw.size and int(raw.max()) <= 255:
+        note = ("16-bit image holds only values 0..255 (an 8-bit image stored as 16 bits?); "
+                "decoded as 16-bit, so it is nearly black")
+        info.notes.append(note)
+        warnings.warn(f"{path}: {note}", stacklevel=3)
     if depth == "float":
         pixels = raw.astype(np.float32)
     else:
@@ -153,6 +166,68 @@ def _read_with_opencv(path: Path) -> tuple[np.ndarray, str]:
     if image.ndim == 3:
         image = image[..., ::-1] if image.shape[2] == 3 else image[..., [2, 1, 0, 3]]
     return np.ascontiguousarray(image), _depth_of(image, path)
+
+
+def image_shape(path: str | Path) -> tuple[int, int, int] | None:
+    """``(height, width, channels)`` of an image file from its header alone, without decoding
+    its pixels (for the memory estimate); None where the header cannot be read. EXR files are
+    counted as 3 channels."""
+    path = Path(path)
+    try:
+        if path.suffix.lower() == ".exr":
+            import OpenEXR
+
+            with OpenEXR.File(str(path), header_only=True) as exr:
+                low, high = exr.header()["dataWindow"]
+            return int(high[1] - low[1] + 1), int(high[0] - low[0] + 1), 3
+        from PIL import Image
+
+        with Image.open(path) as image:
+            bands = len(image.getbands())
+            return image.height, image.width, {2: 1, 4: 3}.get(bands, bands)
+    except Exception:  # an unreadable header is reported when the pixels are read
+        return None
+
+
+def _read_jpeg(path: Path, allow_corrupt: bool) -> tuple[np.ndarray, str]:
+    """Decode a JPEG with libjpeg-turbo in strict mode: libjpeg's warnings ("Corrupt JPEG data:
+    premature end of data segment", "N extraneous bytes before marker", "Premature end of JPEG
+    file") are errors naming the file, or with ``allow_corrupt`` warnings. Its pixels equal
+    OpenCV's (all 72 of gilded-icon compared). CMYK JPEGs are checked the same way, then
+    decoded by OpenCV, which converts them to RGB."""
+    import simplejpeg
+
+    data = path.read_bytes()
+    try:
+        _, _, colorspace, _ = simplejpeg.decode_jpeg_header(data, strict=False)
+    except ValueError:
+        return _read_with_opencv(path)  # not a JPEG inside: OpenCV names what it is, or fails
+    target = {"Gray": "GRAY", "CMYK": "CMYK", "YCCK": "CMYK"}.get(colorspace, "RGB")
+    try:
+        image = simplejpeg.decode_jpeg(data, colorspace=target, strict=True)
+    except ValueError as exc:
+        image = _decode_corrupt_jpeg(data, target, path, str(exc), allow_corrupt)
+    if target == "CMYK":
+        return _read_with_opencv(path)
+    return np.ascontiguousarray(image), "8"
+
+
+def _decode_corrupt_jpeg(data: bytes, target: str, path: Path, problem: str,
+                         allow_corrupt: bool) -> np.ndarray:
+    import simplejpeg
+
+    try:
+        image = simplejpeg.decode_jpeg(data, colorspace=target, strict=False)
+    except ValueError:  # some warnings stay errors without strict: OpenCV decodes through them
+        image = _read_with_opencv(path)[0]
+    if not allow_corrupt:
+        raise CaptureError(f"the JPEG decoder reports corrupt data ({problem}): its pixels "
+                           "would be partly garbage", path,
+                           fix="copy the file again from the camera, or pass --allow-corrupt "
+                               "to use it anyway")
+    warnings.warn(f"{path}: the JPEG decoder reports corrupt data ({problem}); used anyway "
+                  "(--allow-corrupt)", stacklevel=4)
+    return image
 
 
 def _read_tiff(path: Path) -> tuple[np.ndarray, str]:
@@ -251,8 +326,10 @@ WRITE_FORMATS = {"exr": ".exr", "png16": ".png", "png": ".png", "jpg": ".jpg", "
 
 
 def write_image(path: str | Path, image: np.ndarray, encoding: str = "srgb",
-                exr_half: bool = False, jpeg_quality: int = 95) -> None:
-    """Write a linear image atomically; the format follows the file extension.
+                exr_half: bool = False, jpeg_quality: int = 95,
+                temp_dir: str | Path | None = None) -> None:
+    """Write a linear image atomically (:class:`atomic_path`, its temporary file in
+    ``temp_dir`` when given); the format follows the file extension.
 
     ``.exr`` (linear; float32 uncompressed, half ZIP compressed) and ``.tif`` (linear
     float32) keep the values exactly; ``.png`` (16-bit) and ``.jpg`` (8-bit) are encoded with
@@ -265,7 +342,7 @@ def write_image(path: str | Path, image: np.ndarray, encoding: str = "srgb",
     suffix = path.suffix.lower()
     with writing(path):
         path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, temp_dir) as tmp:
         if suffix == ".exr":
             _write_exr(tmp, image, half=exr_half)
         elif suffix in (".tif", ".tiff"):
@@ -318,18 +395,27 @@ def _write_exr(tmp: Path, image: np.ndarray, half: bool) -> None:
 
 
 class atomic_path:
-    """Context manager: yields a temporary path beside ``path``; renames it into place on
-    success and removes it on failure, so a reader never sees a half-written file. The
-    operating system's refusals to write (no permission, disk full, ...) are reported as an
-    :class:`~relume.errors.OutputError` naming ``path``."""
+    """Context manager: yields a temporary path in ``temp_dir`` (default the work folder of
+    ``path``, :func:`relume.outputs.work_folder`, removed again when empty); on success the
+    file is synced to disk and renamed into place, on failure it is removed, so a reader never
+    sees a half-written file. The operating system's refusals to write (no permission, disk
+    full, ...) are reported as an :class:`~relume.errors.OutputError` naming ``path``.
 
-    def __init__(self, path: str | Path) -> None:
+    A ``temp_dir`` must be on the file system of ``path``; it is left in place (tasks writing in
+    parallel share it), so its owner clears it (``relume upsample`` uses its work folder's
+    ``tmp/``)."""
+
+    def __init__(self, path: str | Path, temp_dir: str | Path | None = None) -> None:
         self.path = Path(path)
+        self.own_temp_dir = temp_dir is None
+        self.temp_dir = work_folder(self.path) if temp_dir is None else Path(temp_dir)
 
     def __enter__(self) -> Path:
         with writing(self.path):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.temp_dir.mkdir(parents=True, exist_ok=True)
             fd, name = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=self.path.suffix,
-                                        dir=self.path.parent)
+                                        dir=self.temp_dir)
         os.close(fd)
         self.tmp = Path(name)
         return self.tmp
@@ -339,9 +425,13 @@ class atomic_path:
             if exc_type is None:
                 with writing(self.path):
                     os.chmod(self.tmp, 0o644)
+                    sync_file(self.tmp)
                     os.replace(self.tmp, self.path)
+                    sync_folder(self.path.parent)
         finally:
             self.tmp.unlink(missing_ok=True)
+            if self.own_temp_dir:
+                remove_if_empty(self.temp_dir)
         if isinstance(exc, OSError) and (error := output_error(exc, self.path)) is not None:
             raise error from exc
 

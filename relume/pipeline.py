@@ -38,7 +38,8 @@ import numpy as np
 from relume.config import Config
 from relume.errors import CaptureError
 from relume.field import ReflectanceField
-from relume.outputs import check_output, writing
+from relume.outputs import (check_output, remove_if_empty, remove_path, sync_tree, work_folder,
+                            writing)
 from relume.executor import Executor, SerialExecutor, open_executor
 
 STAGES = ("segmentation", "maps", "synthesis")
@@ -64,7 +65,10 @@ def field_hash(field: ReflectanceField) -> str:
 
 
 def file_hashes(field: ReflectanceField) -> dict[str, str]:
-    """SHA-256 of the capture's source files (light file and images), where they exist."""
+    """SHA-256 of the capture's source files (light file and images), where they exist (or
+    those recorded in ``field.metadata["file_hashes"]``, as a model records them)."""
+    if "file_hashes" in field.metadata:
+        return dict(field.metadata["file_hashes"])
     source = field.metadata.get("source")
     if not source:
         return {}
@@ -95,7 +99,13 @@ class WorkFolder:
 
     @classmethod
     def for_output(cls, output: Path) -> "WorkFolder":
-        return cls(output.parent / f".{output.name}.relume-work")
+        return cls(work_folder(output))
+
+    @property
+    def temp(self) -> Path:
+        """Where files are written before they are renamed into ``capture/`` (never swept into
+        the result: a killed run's partial files stay here and are removed on resume)."""
+        return self.path / "tmp"
 
     def open(self, inputs: str, settings: str, resume: bool) -> None:
         """Start fresh, or (``resume``) continue a run of the same inputs and settings by the
@@ -117,6 +127,7 @@ class WorkFolder:
                                    "run", self.path, fix="rerun without --resume, or with the "
                                                          "configuration of the first run")
             self.state = state
+            self._remove_partial_files()
             return
         with writing(self.path):
             if self.path.exists():
@@ -125,6 +136,16 @@ class WorkFolder:
         self.state = {"method_version": METHOD_VERSION, "inputs": inputs, "settings": settings,
                       "done": []}
         self.save()
+
+    def _remove_partial_files(self) -> None:
+        """Drop what a killed run was writing: its temporary files (and, from older versions,
+        temporary files inside ``capture/``, whose names start with a dot)."""
+        remove_path(self.temp)
+        capture = self.path / "capture"
+        if capture.is_dir():
+            for entry in capture.iterdir():
+                if entry.name.startswith("."):
+                    remove_path(entry)
 
     def _read_state(self, state_file: Path) -> dict:
         """The state of an interrupted run, or a CaptureError when it cannot be read."""
@@ -194,7 +215,8 @@ class RunSummary:
 def upsample(field: ReflectanceField, output: str | Path, config: Config | None = None,
              resume: bool = False, overwrite: bool = False, workers: int | None = None,
              progress: bool = False, echo: Callable[[str], None] = lambda _: None,
-             stop_after: str | None = None, executor: Executor | None = None) -> RunSummary:
+             stop_after: str | None = None, executor: Executor | None = None,
+             model=None) -> RunSummary:
     """Upsample ``field`` and write the dense field to ``output`` (module docstring).
 
     Parameters
@@ -213,29 +235,48 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
     executor : runs those tasks (:mod:`relume.executor`); default one made from
         ``config.execution`` (and ``workers``) for this run.
     stop_after : stop after this stage (tests use it to simulate an interruption).
+    model : a fitted :class:`relume.model.SuperresModel` of ``field`` under ``config``
+        (:func:`upsample_model`): its segmentation and maps stand for the first two stages.
     """
     config = config or Config()
     with open_executor(executor, config.execution, workers) as executor:
         return _upsample(field, output, config, resume, overwrite, executor, progress, echo,
-                         stop_after)
+                         stop_after, model)
+
+
+def upsample_model(model, output: str | Path, config: Config | None = None,
+                   **options) -> RunSummary:
+    """Write the dense field of a fitted :class:`relume.model.SuperresModel` to ``output``:
+    every dense direction synthesised (paper section 6), the same files as :func:`upsample`
+    of the capture the model was fitted to. ``config`` may change the model's ``priors``,
+    ``output`` and ``execution`` sections (:meth:`SuperresModel.with_config`); ``options``
+    are those of :func:`upsample`."""
+    if config is not None:
+        model = model.with_config(config)
+    return upsample(model.measured_field(), output, model.config, model=model, **options)
 
 
 def _upsample(field, output, config: Config, resume, overwrite, executor: Executor,
-              progress, echo, stop_after) -> RunSummary:
+              progress, echo, stop_after, model=None) -> RunSummary:
+    from relume.capture import validate_names
+
     output = Path(output)
     check_output(output, overwrite)
+    validate_names(field.names, what="image name")  # they become file names in the output
     work = WorkFolder.for_output(output)
     work.open(field_hash(field), config_hash(config), resume)
     summary = RunSummary(measured=field.n)
 
-    seg = _stage(work, "segmentation", summary, echo,
-                 lambda: _segment(field, config, executor, progress, work),
-                 lambda: _load_segmentation(work))
+    seg = model if model is not None else _stage(   # the model holds the segmentation's D
+        work, "segmentation", summary, echo,
+        lambda: _segment(field, config, executor, progress, work),
+        lambda: _load_segmentation(work))
     if stop_after == "segmentation":
         return summary
-    maps = _stage(work, "maps", summary, echo,
-                  lambda: _upsample_maps(field, seg, config, executor, progress, work),
-                  lambda: _load_maps(work))
+    maps = model.maps if model is not None else _stage(
+        work, "maps", summary, echo,
+        lambda: _upsample_maps(field, seg, config, executor, progress, work),
+        lambda: _load_maps(work))
     summary.synthesised = len(maps.directions) - field.n
     summary.reports = len(maps.reports)
     summary.flow_trust = _mean_or_none(maps.flow_trust)
@@ -244,7 +285,7 @@ def _upsample(field, output, config: Config, resume, overwrite, executor: Execut
         return summary
     start = time.perf_counter()
     stats = synthesise_all(field, seg, maps, work.path / "capture", config, executor, progress,
-                           stop_after)
+                           stop_after, temp_dir=work.temp)
     summary.seconds["synthesis"] = time.perf_counter() - start
     summary.extrapolated_share, summary.regularised_share = stats
     if stop_after == "synthesis-partial":
@@ -286,6 +327,7 @@ def _segment(field, config, executor, progress, work: WorkFolder):
     tmp = work.path / "segmentation.zarr.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     save_maps(field, seg, tmp)
+    sync_tree(tmp)
     shutil.rmtree(work.path / "segmentation.zarr", ignore_errors=True)
     os.replace(tmp, work.path / "segmentation.zarr")
     return seg
@@ -366,21 +408,26 @@ def output_names(field: ReflectanceField, count: int, suffix: str) -> list[str]:
 def _synthesise_task(index: int, inputs: dict):
     """Synthesise direction ``index`` of the maps and write it (a task of the executor)."""
     from relume.imageio import write_image
+    from relume.model import synthesise_direction
 
     path = inputs["folder"] / inputs["names"][index]
-    image, share = _synthesise_in_memory(index, inputs)
-    write_image(path, image, encoding=inputs["encoding"])
+    image, share = synthesise_direction(index, inputs)
+    write_image(path, image, encoding=inputs["encoding"], temp_dir=inputs["temp_dir"])
     return share
 
 
 def synthesise_all(field, seg, maps, folder: Path, config: Config,
                    executor: Executor | None = None, progress: bool = False,
-                   stop_after: str | None = None) -> tuple[float, float]:
+                   stop_after: str | None = None,
+                   temp_dir: Path | None = None) -> tuple[float, float]:
     """Write every image of the dense field into ``folder`` that is not there yet, in
     ``config.output.format``: measured images as they are, synthesised ones by
     :func:`relume.synthesis.synthesise` (with priors when ``config.priors.enabled``), as the
     tasks of ``executor`` (serial when None). Returns the mean shares of extrapolated and
-    regularised pixels of the images synthesised now."""
+    regularised pixels of the images synthesised now.
+
+    Each image is written in ``temp_dir`` (default the work folder of ``folder``), synced, then
+    renamed into ``folder``, so ``folder`` only ever holds complete images."""
     from tqdm import tqdm
 
     from relume.imageio import write_image
@@ -389,16 +436,18 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config,
     suffix = FORMATS[config.output.format]
     encoding = _encoding(config)
     names = output_names(field, len(maps.directions) - field.n, suffix)
+    temp_dir = Path(temp_dir) if temp_dir is not None else work_folder(folder)
     for i in range(field.n):
         if not (folder / names[i]).is_file():
-            write_image(folder / names[i], field.images[i], encoding=encoding)
+            write_image(folder / names[i], field.images[i], encoding=encoding, temp_dir=temp_dir)
     todo = [k for k in range(field.n, len(maps.directions)) if not (folder / names[k]).is_file()]
     if stop_after == "synthesis-partial":
         todo = todo[: len(todo) // 2]
     if not todo:
+        remove_if_empty(temp_dir)
         return 0.0, 0.0
     inputs = dict(folder=folder, names=names, maps=maps, diffuse=seg.diffuse, config=config,
-                  encoding=encoding,
+                  encoding=encoding, temp_dir=temp_dir,
                   sbar=measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours))
     bar = tqdm(total=len(todo), desc="synthesis", unit="img", leave=False,
                disable=None if progress else True)
@@ -409,6 +458,7 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config,
             bar.update()
     finally:
         bar.close()
+    remove_if_empty(temp_dir)
     shares = np.asarray(shares)
     return float(shares[:, 0].mean()), float(shares[:, 1].mean())
 
@@ -447,6 +497,22 @@ def field_description(field, maps, config: Config, names: list[str]) -> dict:
                           "direction": int(r.direction), "message": r.message} for r in maps.reports],
         "lights": lights,
     }
+
+
+def disk_estimate(field: ReflectanceField, config: Config) -> tuple[int, str]:
+    """An upper estimate of the disk space ``upsample`` needs, and what it counts: at most
+    ``n * 4**levels`` directions (a subdivision round adds one direction per edge, and a
+    triangulation has fewer than 3 edges per direction), each an uncompressed image (4 bytes a
+    value for EXR, 2 for 16-bit PNG, twice for zarr, which is made from an EXR folder), plus the
+    work folder's maps (about 4 bytes a pixel per direction and 8 a value per measured light)."""
+    h, w, c = field.shape
+    dense = field.n * 4 ** config.levels
+    fmt = config.output.format
+    image = h * w * c * (2 if fmt == "png16" else 4) + 4096
+    images = dense * image * (2 if fmt == "zarr" else 1)
+    work = dense * h * w * 4 + field.n * h * w * c * 8
+    return images + work, (f"at most {dense} images of {w}x{h} as {fmt}, and the maps of the "
+                           "work folder")
 
 
 def _finalise(field, maps, work: WorkFolder, output: Path, config: Config, overwrite):
@@ -498,75 +564,20 @@ def _exr_folder_to_zarr(folder: Path, output: Path, overwrite: bool) -> None:
 def predict_superres(train: ReflectanceField, directions: np.ndarray,
                      config: Config | None = None, workers: int | None = None,
                      executor: Executor | None = None):
-    """Predict images at ``directions`` from the upsampled field of ``train`` (issue: superres),
-    with image-based priors when ``config.priors.enabled``.
-
-    Segments ``train``, upsamples its maps, then synthesises only the dense directions that the
-    queries need (the corners of the dense triangles containing them) and blends them
-    barycentrically on the dense triangulation, exactly as relighting the full upsampled field
-    with ``linear`` would (each synthesised image depends only on its own index, so the
-    images are those of a full run).
+    """Predict images at ``directions`` from the upsampled field of ``train`` (paper sections
+    4-6), with image-based priors when ``config.priors.enabled``: fits a
+    :class:`relume.model.SuperresModel` and renders the directions with it (only the dense
+    directions the queries need are synthesised, and the result equals the full upsampled
+    field relit with ``linear``).
 
     ``workers`` overrides ``config.execution.workers``; ``executor`` runs the tasks
     (:mod:`relume.executor`; default one made from ``config.execution`` for this call).
 
     Returns ``(images (q, H, W, C), info)`` with the shares of pixels extrapolated and
-    regularised over the synthesised images used.
+    regularised over the synthesised images used (:meth:`SuperresModel.predict`).
     """
-    from relume.sphere import barycentric_weights, triangulate
-    from relume.synthesis import measured_blurred_shadows
+    from relume.model import SuperresModel
 
     config = config or Config()
     with open_executor(executor, config.execution, workers) as executor:
-        seg, maps = _prepared(train, config, executor)
-        corners, weights = barycentric_weights(triangulate(maps.directions, train.full_sphere),
-                                               np.asarray(directions, dtype=np.float64))
-        needed = sorted(set(int(k) for k in corners[weights > 1e-6].ravel()))
-        synthesised = [k for k in needed if k >= train.n]
-        inputs = dict(maps=maps, diffuse=seg.diffuse, config=config,
-                      sbar=measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours))
-        results = list(executor.map(_synthesise_in_memory, synthesised, inputs))
-    images = {k: image for k, (image, _) in zip(synthesised, results)}
-    images.update({k: train.images[k] for k in needed if k < train.n})
-    out = np.zeros((len(directions),) + train.shape, dtype=np.float32)
-    for q, (idx, w) in enumerate(zip(corners, weights)):
-        for k, wk in zip(idx, w):
-            if wk > 1e-6:
-                out[q] += np.float32(wk) * images[int(k)]
-    shares = np.asarray([s for _, s in results]) if results else np.zeros((1, 2))
-    info = {"extrapolated_share": float(shares[:, 0].mean()),
-            "regularised_share": float(shares[:, 1].mean()),
-            "synthesised_images": len(synthesised), "dense_directions": len(maps.directions),
-            "edge_reports": len(maps.reports),
-            "flow_trust": _mean_or_none(maps.flow_trust),
-            "shadow_trust": _mean_or_none(maps.shadow_trust)}
-    return out, info
-
-
-_PREPARED: dict = {}
-
-
-def _prepared(train: ReflectanceField, config: Config, executor: Executor):
-    """Segmentation and upsampled maps of ``train``, kept for the next call with the same
-    field and the same configuration up to its ``priors``, ``output`` and ``execution``
-    sections, which the maps do not depend on (the bench runs superres and superres-nopriors
-    on one field)."""
-    from relume.segmentation import segment_field
-
-    settings = {k: v for k, v in config.method_dict().items() if k not in ("priors", "output")}
-    key = (field_hash(train), json.dumps(settings, sort_keys=True))
-    if _PREPARED.get("key") != key:
-        _PREPARED.clear()
-        seg = segment_field(train, config, executor=executor)
-        maps = upsample_segmentation(train, seg, config, executor)
-        _PREPARED.update(key=key, value=(seg, maps))
-    return _PREPARED["value"]
-
-
-def _synthesise_in_memory(index: int, inputs: dict):
-    """Synthesise direction ``index`` of the maps (a task of the executor)."""
-    from relume.synthesis import synthesise
-
-    s = inputs
-    image, stats = synthesise(index, s["maps"], s["diffuse"], s["sbar"], config=s["config"])
-    return image, (stats.extrapolated_share, stats.regularised_share)
+        return SuperresModel(config, executor).fit(train).predict(directions)

@@ -43,12 +43,13 @@ from scipy.spatial import cKDTree
 
 from relume import sphere
 from relume.color import srgb_decode_extended, srgb_encode_extended
-from relume.errors import ModelError, OptionError
+from relume.errors import CaptureError, ModelError, OptionError, UserError
 from relume.field import ReflectanceField
 
 __all__ = [
     "HSHModel",
     "LinearModel",
+    "METHODS",
     "MODELS",
     "NearestModel",
     "PTMModel",
@@ -513,7 +514,15 @@ def _hsh3(field: ReflectanceField, **params) -> HSHModel:
     return HSHModel(field, order=3, **params)
 
 
-#: The relighting methods by name (METHOD.md, "Evaluation protocol": the baselines).
+def _superres(field: ReflectanceField, **params) -> RelightingModel:
+    """The superresolution field (paper sections 4-6): :class:`relume.model.SuperresModel`,
+    with ``config``, ``executor`` and ``progress`` as parameters."""
+    from relume.model import fit_superres
+
+    return fit_superres(field, **params)
+
+
+#: The classic relighting models by name (METHOD.md, "Evaluation protocol": the baselines).
 MODELS = {
     "nearest": NearestModel,
     "linear": LinearModel,
@@ -522,6 +531,10 @@ MODELS = {
     "hsh3": _hsh3,
     "rbf": RBFModel,
 }
+#: Every relighting method :func:`fit` knows: the classic models of :data:`MODELS` (linear in
+#: their coefficient images, held in memory) and the paper's superresolution field
+#: (:class:`relume.model.SuperresModel`, whose dense images are synthesised on demand).
+METHODS = {**MODELS, "superres": _superres}
 
 
 def fit(field: ReflectanceField, method: str = "linear", **params) -> RelightingModel:
@@ -531,9 +544,10 @@ def fit(field: ReflectanceField, method: str = "linear", **params) -> Relighting
     ----------
     field : ReflectanceField
     method : str, default "linear"
-        One of :data:`MODELS`: nearest, linear, ptm, hsh2, hsh3, rbf.
+        One of :data:`METHODS`: nearest, linear, ptm, hsh2, hsh3, rbf, superres.
     **params
-        Passed to the model (e.g. ``sigma`` for rbf, ``below_horizon`` for linear).
+        Passed to the model (e.g. ``sigma`` for rbf, ``below_horizon`` for linear,
+        ``config`` for superres: a :class:`relume.config.Config`).
 
     Returns
     -------
@@ -547,11 +561,24 @@ def fit(field: ReflectanceField, method: str = "linear", **params) -> Relighting
         The model cannot represent this capture (PTM/HSH on a full sphere, too few lights).
     """
     try:
-        make = MODELS[method]
+        make = METHODS[method]
     except KeyError:
         raise OptionError(f"--method {method!r}: unknown relighting method; known: "
-                          f"{', '.join(MODELS)} (e.g. --method linear)") from None
-    return make(field, **params)
+                          f"{', '.join(METHODS)} (e.g. --method linear)") from None
+    try:
+        return make(field, **params)
+    except (CaptureError, ModelError) as exc:
+        raise _naming_source(exc, field.metadata.get("source")) from exc
+
+
+def _naming_source(error: CaptureError | ModelError, source: str | None) -> UserError:
+    """The same error with the capture it is about named, when it names no file yet (the
+    triangulation and the models see directions, not files)."""
+    if source is None or (isinstance(error, CaptureError) and error.path is not None):
+        return error
+    if isinstance(error, CaptureError):
+        return CaptureError(error.problem, source, fix=error.fix)
+    return ModelError(f"{source}: {error}")
 
 
 # --------------------------------------------------------------------------------------------

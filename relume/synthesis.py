@@ -49,14 +49,17 @@ __all__ = [
     "blur_neighbours",
     "blurred_shadow",
     "blurred_shadows",
+    "interpolate",
     "measured_blurred_shadows",
     "prior_sources",
     "reconstruct",
     "regularise",
+    "SynthesisParts",
     "SynthesisStats",
     "sh_extrapolate",
     "sharp_shadow_trust",
     "synthesise",
+    "synthesise_parts",
     "target_shadow",
 ]
 
@@ -539,12 +542,32 @@ class Reconstruction:
     fallback: np.ndarray
 
 
-def _interpolate(diffuse: np.ndarray, corners: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Barycentric interpolation ``sum_i w_i D[corner_i]`` (H, W, C) float32."""
-    out = np.zeros(diffuse.shape[1:], dtype=np.float32)
+def interpolate(images: np.ndarray, corners: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation ``sum_i w_i images[corner_i]`` (H, W, C) float32 (paper 6.1:
+    the interpolation of ``D`` where every corner saw a pixel in the same state; the relit
+    field on a triangulation, METHOD.md "Output and relighting").
+
+    Parameters
+    ----------
+    images : (n, H, W, C) array, or any mapping from a corner index to its (H, W, C) image.
+    corners : (k,) int, the corners.
+    weights : (k,) their weights; corners of weight at most ``DROP_BELOW`` are skipped.
+
+    Returns
+    -------
+    (H, W, C) float32, accumulated in float32 in the order of ``corners``.
+    """
+    out = None
     for i, wi in zip(corners, weights):
-        out += np.float32(wi) * diffuse[i]
-    return out
+        if wi <= DROP_BELOW:
+            continue
+        term = np.float32(wi) * images[int(i)]
+        out = term if out is None else out + term
+    if out is None:   # no corner has weight (below a dome's horizon): black
+        if len(corners) == 0:
+            raise ValueError("interpolate needs at least one corner")
+        return np.zeros(np.shape(images[int(corners[0])]), np.float32)
+    return out.astype(np.float32, copy=False)
 
 
 def _restricted(diffuse, corners, weights, sbar_c, lit_state, min_weight, pixels):
@@ -661,7 +684,7 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
         none = np.zeros((h, wd), bool)
         return Reconstruction(zero, zero.copy(), zero.copy(), none, none.copy(), none.copy())
     w = w / w.sum()
-    interp = _interpolate(diffuse, corners, w)
+    interp = interpolate(diffuse, corners, w)
     sbar_c = sbar_measured[corners]
     fit_options = dict(sh_neighbours=sh_neighbours, min_samples=min_samples,
                        min_weight=min_weight, robust=robust, irls_iterations=irls_iterations,
@@ -997,6 +1020,45 @@ def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
     -------
     image (H, W, C) float32 and its :class:`SynthesisStats`.
     """
+    parts = synthesise_parts(index, maps, diffuse, sbar_measured, priors=priors,
+                             neighbours=neighbours, sbar_k=sbar_k, prior_count=prior_count,
+                             config=config, reconstruct_options=reconstruct_options,
+                             regularise_options=regularise_options)
+    return parts.image, parts.stats
+
+
+@dataclass(frozen=True)
+class SynthesisParts:
+    """The layers of one synthesised image (paper section 6), for diagnostics and figures.
+
+    Attributes
+    ----------
+    sbar : (H, W) float32, ``Sbar_k``: the per-pixel weight of ``R_lit`` against
+        ``R_shadowed`` (with the sharp-shadow trust applied, :func:`target_shadow`).
+    reconstruction : the :class:`Reconstruction` ``R_reco`` (both hypotheses in it).
+    diffuse : (H, W, C) float32, ``R_reco`` regularised with image-based priors (paper 6.2;
+        ``R_reco`` itself without priors).
+    highlight : (H, W, C) float32, the upsampled highlight layer ``H_k``.
+    image : (H, W, C) float32, ``diffuse + highlight``.
+    stats : :class:`SynthesisStats`.
+    """
+
+    sbar: np.ndarray
+    reconstruction: Reconstruction
+    diffuse: np.ndarray
+    highlight: np.ndarray
+    image: np.ndarray
+    stats: SynthesisStats
+
+
+def synthesise_parts(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
+                     priors: bool | None = None, neighbours: int | None = None,
+                     sbar_k: np.ndarray | None = None, prior_count: int | None = None,
+                     config=None, reconstruct_options: dict | None = None,
+                     regularise_options: dict | None = None) -> SynthesisParts:
+    """:func:`synthesise` keeping its layers (paper section 6; same parameters): ``Sbar_k``,
+    ``R_reco`` with its lit and shadowed hypotheses, the regularised diffuse image and the
+    highlight layer. Returns :class:`SynthesisParts`."""
     config = config or DEFAULTS
     priors = config.priors.enabled if priors is None else priors
     if neighbours is None:
@@ -1017,8 +1079,10 @@ def synthesise(index: int, maps, diffuse: np.ndarray, sbar_measured: np.ndarray,
         options.update(regularise_options or {})
         image = regularise(image, reco.uncertain, sources, **options)
         regularised = float(reco.uncertain.mean())
-    image = image + maps.highlight[index]
+    highlight = maps.highlight[index]
     stats = SynthesisStats(extrapolated_share=float(reco.extrapolated.mean()),
                            regularised_share=regularised,
                            fallback_share=float(reco.fallback.mean()))
-    return image.astype(np.float32), stats
+    return SynthesisParts(sbar=np.asarray(sbar_k, np.float32), reconstruction=reco,
+                          diffuse=np.asarray(image, np.float32), highlight=highlight,
+                          image=(image + highlight).astype(np.float32), stats=stats)

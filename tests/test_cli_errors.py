@@ -278,17 +278,38 @@ def test_relight_onto_a_folder(rti_folder: Path, tmp_path: Path) -> None:
     assert siblings(out) == ["capture", "folder.png"]
 
 
-def test_info_refuses_an_existing_plot(rti_folder: Path) -> None:
-    image = rti_folder / "image01.png"
-    before = image.read_bytes()
-    result = run_cli("info", rti_folder, "--plot", image)
+def test_info_refuses_an_existing_plot(rti_folder: Path, tmp_path: Path) -> None:
+    plot = tmp_path / "plot.png"
+    plot.write_bytes(b"keep me")
+    result = run_cli("info", rti_folder, "--plot", plot)
     assert result.exit_code == EXIT_BAD_INPUT and "--overwrite" in result.output
-    assert image.read_bytes() == before
+    assert plot.read_bytes() == b"keep me"
 
 
-def test_evaluate_refuses_an_existing_json(rti_folder: Path) -> None:
-    lp = rti_folder / "dirs.lp"
-    before = lp.read_text()
-    result = run_cli("evaluate", rti_folder, "--holdout", "3", "--json", lp)
-    assert result.exit_code == EXIT_BAD_INPUT and "already exists" in result.output
-    assert lp.read_text() == before
+@pytest.mark.parametrize("overwrite", [[], ["--overwrite"]])
+def test_reports_never_replace_an_input(rti_folder: Path, overwrite: list) -> None:
+    """An input file as the --plot or --json output is refused, --overwrite or not."""
+    image, lp = rti_folder / "image01.png", rti_folder / "dirs.lp"
+    before = image.read_bytes(), lp.read_bytes()
+    for args in (["info", rti_folder, "--plot", image],
+                 ["evaluate", rti_folder, "--holdout", "3", "--json", lp]):
+        result = run_cli(*args, *overwrite)
+        assert result.exit_code == EXIT_BAD_INPUT, result.output
+        assert "inside the input capture" in result.output
+    assert (image.read_bytes(), lp.read_bytes()) == before
+
+
+def test_a_closed_output_pipe_is_not_a_bug(rti_folder: Path) -> None:
+    """``relume info CAP | head -1``: the reader leaves before relume prints; exit 141 (what
+    shells report for SIGPIPE), no traceback, no bug line."""
+    import subprocess
+    import sys
+
+    from relume.cli import EXIT_BROKEN_PIPE
+
+    process = subprocess.Popen([sys.executable, "-m", "relume.cli", "info", str(rti_folder)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process.stdout.close()                  # before relume has loaded the capture
+    _, errors = process.communicate(timeout=120)
+    assert process.returncode == EXIT_BROKEN_PIPE, errors
+    assert b"Traceback" not in errors and b"bug" not in errors

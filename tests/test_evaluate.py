@@ -137,12 +137,39 @@ def test_relight_cli_point_area_and_envmap(tmp_path: Path, scene_fields) -> None
 
 
 def test_demo_writes_its_outputs(tmp_path: Path) -> None:
+    import imageio_ffmpeg
+    from PIL import Image
+
     from relume.demo import run_demo
 
-    report = run_demo(tmp_path / "demo", lights=40, test_lights=6, width=48, height=36,
-                      methods=("nearest", "linear"), echo=lambda _: None)
-    assert set(report["methods"]) == {"nearest", "linear"}
-    for name in ("comparison.png", "error_maps.png", "table.txt", "results.json", "directions.png",
-                 "config.json"):
-        assert (tmp_path / "demo" / name).is_file(), name
-    assert relume.load(tmp_path / "demo" / "capture").n == 40
+    out = tmp_path / "demo"
+    report = run_demo(out, lights=30, test_lights=4, width=40, height=30, levels=1,
+                      sweep_frames=4, methods=("superres", "linear"), echo=lambda _: None)
+    assert list(report["methods"]) == ["superres", "linear"]
+    assert set(json.loads((out / "results.json").read_text())["methods"]) == {"superres", "linear"}
+    assert report["methods"]["superres"]["fit_seconds"] > 0
+    for name in ("comparison.png", "error_maps.png", "table.txt", "directions.png", "config.json",
+                 "sweep.mp4", "sweep.gif"):
+        assert (out / name).is_file(), name
+    assert "superres" in (out / "table.txt").read_text()
+    frames = imageio_ffmpeg.read_frames(str(out / "sweep.mp4"))
+    assert next(frames)["size"] == (3 * 40, 30)   # superres | linear | ground truth
+    assert sum(1 for _ in frames) == 4
+    with Image.open(out / "sweep.gif") as gif:
+        assert gif.size == (3 * 40, 30)
+    assert relume.load(out / "capture").n == 30
+
+
+def test_worst_window_counts_only_the_region() -> None:
+    from relume.demo import worst_window
+
+    errors = np.zeros((3, 20, 30))
+    region = np.zeros((3, 20, 30), bool)
+    errors[0, 2:6, 3:7] = 100.0          # large, but outside the region
+    errors[2, 12:16, 20:24] = 10.0       # smaller, inside it
+    region[2, 10:18, 18:26] = True
+    assert worst_window(errors, region, 4) == (2, 12, 20)
+    errors[2, 17:20, 27:30] = 50.0       # at the corner: windows stay inside the image
+    region[2, 17:20, 27:30] = True
+    light, top, left = worst_window(errors, region, 4)
+    assert light == 2 and top + 4 <= 20 and left + 4 <= 30 and (top, left) == (16, 26)

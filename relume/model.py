@@ -1,0 +1,639 @@
+"""The superresolution field as a model: fit once, render any light (paper sections 4-6).
+
+Fitting does what every light has in common: the segmentation of section 4, the upsampled
+shadow maps and highlight layers of section 5 and the trust maps (where the flow and the sharp
+shadow maps are trusted). Rendering synthesises (section 6) only the images of the dense
+directions a light needs and blends them linearly on the dense triangulation, so a frame equals
+the written dense field relit with ``linear`` and never needs that field::
+
+    model = relume.fit(field, "superres")               # or relight.fit(field, "superres")
+    image = model.render([0.3, 0.2, 0.93])              # (H, W, C) float32, linear
+    parts = model.render([0.3, 0.2, 0.93], layers=True) # Layers: hypotheses, Sbar, H, weights
+    image = relight.render_envmap(model, envmap)        # disc and environment lights as usual
+    model.save("icon.model")                            # relume.load_model("icon.model")
+
+Synthesised images are kept in a bounded least-recently-used cache
+(``config.execution.cache_images``); each depends only on its own direction (its random draws
+are keyed by its index), so the cache never changes a result.
+
+On disk a model is a folder: ``model.json`` (the manifest: format version, configuration,
+input hashes, relume's and the method's versions, names, counts, edge reports) and
+``data.zarr``, a zarr v3 store chunked by light and spatial tile (:data:`TILE` px):
+
+=====================  ==========================  =========================================
+array                  shape, dtype                chunks
+=====================  ==========================  =========================================
+``images``             (n, H, W, C) float32         (1, TILE, TILE, C): the measured images
+``diffuse``            (n, H, W, C) float32         (1, TILE, TILE, C): their ``D``
+``lit``                (m, H, ceil(W/8)) uint8      (1, TILE, TILE/8): shadow maps, rows packed
+``highlight_offsets``  (m + 1,) int64               ``H_k`` is entries ``offsets[k]:[k+1]``
+``highlight_indices``  (total,) int32               flat pixel indices, ascending per light
+``highlight_values``   (total, C) float32           (so a tile's rows are one range)
+``directions``         (m, 3) float64               the dense directions, measured first
+``level``, ``parents``, ``triangle``, ``weights``   the subdivision (UpsampledMaps)
+``flow_trust``         (H, W) float32               (TILE, TILE); absent when not checked
+``shadow_trust``       (H, W) float32               (TILE, TILE); absent when not checked
+=====================  ==========================  =========================================
+
+Nothing is pickled: the manifest is JSON and the arrays are plain numbers.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from relume import sphere
+from relume.config import DEFAULTS, Config
+from relume.errors import ModelError
+from relume.executor import Executor, SerialExecutor, open_executor
+from relume.field import ReflectanceField
+from relume.relight import RelightingModel, _broadcast_channels
+from relume.sphere import DROP_BELOW
+
+__all__ = ["Layers", "MODEL_FORMAT", "MODEL_FORMAT_VERSION", "SuperresModel", "fit_superres",
+           "load_model", "synthesise_direction"]
+
+MODEL_FORMAT = "relume-superres-model"
+#: Version of the model folder's layout; a reader refuses a newer one.
+MODEL_FORMAT_VERSION = 1
+MANIFEST = "model.json"
+STORE = "data.zarr"
+TILE = 256
+#: Misses synthesised in this process rather than on the executor (a pool costs its start).
+SERIAL_MISSES = 3
+#: Images synthesised per executor batch when streaming a many-light sum.
+BATCH = 64
+
+
+@dataclass(frozen=True)
+class Layers:
+    """The parts of one rendered point light (diagnostics and figures).
+
+    Every field is a blend of the dense corners with the same barycentric weights as the image,
+    so ``image == diffuse + highlight`` (up to float32 rounding). A measured corner contributes
+    its observed ``D`` to both hypotheses and its binary shadow map to ``sbar``.
+
+    Attributes
+    ----------
+    image : (H, W, C) float32, what :meth:`SuperresModel.render` returns.
+    diffuse : (H, W, C) float32, the diffuse part (``R_reco``, regularised with priors).
+    highlight : (H, W, C) float32, the upsampled highlight layers ``H``.
+    lit, shadowed : (H, W, C) float32, the hypotheses ``R_lit`` and ``R_shadowed`` (paper 6.1).
+    sbar : (H, W) float32, ``Sbar``: the per-pixel weight of ``R_lit`` against ``R_shadowed``.
+    shadow_trust : (H, W) float32 or None, weight of the sharp shadow maps in ``Sbar``.
+    flow_trust : (H, W) float32 or None, weight of the flow in the highlight layers.
+    corners : (k,) int, the dense directions blended; ``weights`` (k,) their weights.
+    """
+
+    image: np.ndarray
+    diffuse: np.ndarray
+    highlight: np.ndarray
+    lit: np.ndarray
+    shadowed: np.ndarray
+    sbar: np.ndarray
+    shadow_trust: np.ndarray | None
+    flow_trust: np.ndarray | None
+    corners: np.ndarray
+    weights: np.ndarray
+
+
+def synthesise_direction(index: int, inputs: dict):
+    """Synthesise dense direction ``index`` (paper section 6; a task of the executor).
+
+    ``inputs`` is :meth:`SuperresModel.synthesis_inputs`. Returns the image (H, W, C) float32
+    and the shares of its pixels extrapolated and regularised."""
+    from relume.synthesis import synthesise
+
+    s = inputs
+    image, stats = synthesise(index, s["maps"], s["diffuse"], s["sbar"], config=s["config"])
+    return image, (stats.extrapolated_share, stats.regularised_share)
+
+
+class SuperresModel(RelightingModel):
+    """The upsampled reflectance field as a relighting model (paper sections 4-6).
+
+    Estimator style: ``SuperresModel(config).fit(field)`` prepares once;
+    :meth:`render` then works at any direction. The coefficient images of the base class are
+    the images of the dense directions (measured ones first), synthesised on demand, and the
+    basis is linear blending on the dense triangulation.
+
+    Parameters
+    ----------
+    config : relume.config.Config, optional
+        The method's parameters (the paper's defaults); ``execution.cache_images`` bounds the
+        cache of synthesised images.
+    executor : relume.executor.Executor, optional
+        Runs fitting and the synthesis of many images at once (default one made from
+        ``config.execution`` for each such call; the caller closes one passed in).
+    """
+
+    name = "superres"
+    space = "linear"
+    quadrature_spacing_deg = 1.0
+
+    def __init__(self, config: Config | None = None, executor: Executor | None = None) -> None:
+        self.config = config or DEFAULTS
+        self.executor = executor
+        self.maps = None
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.shares: dict[int, tuple[float, float]] = {}
+
+    # --- fitting ---------------------------------------------------------------------------
+
+    def fit(self, field: ReflectanceField, progress: bool = False) -> "SuperresModel":
+        """Segment ``field`` (section 4), upsample its maps and compute the trust maps
+        (section 5, :func:`relume.pipeline.upsample_segmentation`). Returns ``self``."""
+        from relume.pipeline import upsample_segmentation
+        from relume.segmentation import segment_field
+
+        with open_executor(self.executor, self.config.execution) as executor:
+            seg = segment_field(field, self.config, progress=progress, executor=executor)
+            maps = upsample_segmentation(field, seg, self.config, executor, progress)
+        return self.set_fitted(field, seg.diffuse, maps)
+
+    def set_fitted(self, field: ReflectanceField, diffuse: np.ndarray, maps,
+                   inputs: dict | None = None) -> "SuperresModel":
+        """Take the fitted state from its parts: the measured ``field``, its ``D`` and the
+        upsampled maps of that field under ``self.config``. Returns ``self``."""
+        from relume.pipeline import field_hash, file_hashes
+
+        self.images = np.asarray(field.images, dtype=np.float32)
+        self.diffuse = np.asarray(diffuse, dtype=np.float32)
+        self.maps = maps
+        self.names = list(field.names)
+        self.measured_directions = np.asarray(field.directions, dtype=np.float64)
+        self.full_sphere = bool(field.full_sphere)
+        self.zero_below_horizon = not self.full_sphere
+        self.inputs = inputs or {"source": str(field.metadata.get("source", "")),
+                                 "hash": field_hash(field), "files": file_hashes(field)}
+        self.directions = sphere.normalize(maps.directions)
+        self.triangulation = sphere.triangulate(maps.directions, self.full_sphere)
+        self.sbar_measured = _measured_sbar(maps, self.config)
+        self._cache.clear()
+        self.shares.clear()
+        return self
+
+    def with_config(self, config: Config) -> "SuperresModel":
+        """The same fitted state under another configuration that shares it: only the
+        ``priors``, ``output`` and ``execution`` sections may differ (the segmentation and
+        the maps do not depend on them). The cache starts empty."""
+        if _fit_settings(config) != _fit_settings(self.config):
+            raise ModelError("this model was fitted with other settings than the new "
+                             "configuration's (only its priors, output and execution sections "
+                             "may differ); fit a new model")
+        other = SuperresModel(config, self.executor)
+        other.set_fitted(self.measured_field(), self.diffuse, self.maps, self.inputs)
+        return other
+
+    def measured_field(self) -> ReflectanceField:
+        """The measured capture the model was fitted to (its images, directions and names)."""
+        return ReflectanceField(self.images, self.measured_directions, self.names,
+                                metadata={"source": self.inputs.get("source", ""),
+                                          "file_hashes": dict(self.inputs.get("files", {})),
+                                          "full_sphere": self.full_sphere})
+
+    def _fitted(self) -> None:
+        if self.maps is None:
+            raise ModelError("the superres model is not fitted: call fit(field) or load_model")
+
+    # --- the base class's interface --------------------------------------------------------
+
+    @property
+    def n_measured(self) -> int:
+        """Number of measured directions (the first of :attr:`directions`)."""
+        return len(self.images)
+
+    @property
+    def k(self) -> int:
+        """Number of dense directions (the coefficient images)."""
+        return len(self.maps.directions)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.maps.image_shape)  # type: ignore[return-value]
+
+    @property
+    def cache_size(self) -> int:
+        """Most synthesised images held (``config.execution.cache_images``)."""
+        return int(self.config.execution.cache_images)
+
+    def _basis(self, q: np.ndarray):
+        return sphere.weight_matrix(self.triangulation, q)
+
+    def render(self, direction: np.ndarray, layers: bool = False):
+        """Image under a point light from ``direction`` (METHOD.md "Output and relighting").
+
+        The barycentric blend of the images of the dense triangle containing the direction,
+        synthesised on demand (paper section 6) and cached.
+
+        Parameters
+        ----------
+        direction : array_like, shape (3,) or (q, 3)
+        layers : bool, default False
+            Return the :class:`Layers` of one direction instead of the image.
+
+        Returns
+        -------
+        ndarray, shape (H, W, C) (or (q, H, W, C)), float32, linear; or Layers
+        """
+        self._fitted()
+        d = np.asarray(direction, dtype=np.float64)
+        queries = sphere.normalize(np.atleast_2d(d))
+        if layers:
+            if len(queries) != 1:
+                raise ValueError("layers=True renders one direction at a time")
+            return self._layers(queries[0])
+        corners, weights = sphere.barycentric_weights(self.triangulation, queries)
+        images = self.dense_images(_weighted_corners(corners, weights))
+        out = np.stack([self._blend(images, c, w) for c, w in zip(corners, weights)])
+        return out[0] if d.ndim == 1 else out
+
+    def apply(self, coefficient_weights: np.ndarray) -> np.ndarray:
+        """Image from weights of the dense images (the base class's disc and environment
+        lights end here): the weighted sum streamed over the images with weight, the misses
+        synthesised on the executor, so at most :attr:`cache_size` images are held."""
+        self._fitted()
+        w = np.asarray(coefficient_weights, dtype=np.float64)
+        w = w.reshape(len(w), -1)
+        channels = self.shape[2] if w.shape[1] == 1 else _broadcast_channels(self.shape[2],
+                                                                              w.shape[1])
+        out = np.zeros(self.shape[:2] + (channels,), dtype=np.float64)
+        active = np.flatnonzero(np.any(w != 0, axis=1))
+        for k, image in self.iter_dense_images(active):
+            for c in range(channels):
+                out[..., c] += w[k, min(c, w.shape[1] - 1)] * image[..., min(c, self.shape[2] - 1)]
+        return out.astype(np.float32)
+
+    # --- the dense images ------------------------------------------------------------------
+
+    def synthesis_inputs(self) -> dict:
+        """The read-only inputs of :func:`synthesise_direction`."""
+        return dict(maps=self.maps, diffuse=self.diffuse, config=self.config,
+                    sbar=self.sbar_measured)
+
+    def cached(self) -> list[int]:
+        """Dense directions whose images the cache holds, least recently used first."""
+        return list(self._cache)
+
+    def dense_images(self, indices) -> dict[int, np.ndarray]:
+        """The images of dense directions ``indices`` (measured or synthesised), by index."""
+        return dict(self.iter_dense_images(indices))
+
+    def iter_dense_images(self, indices):
+        """Yield ``(index, image)`` for dense directions ``indices`` in their order; misses
+        are synthesised (more than :data:`SERIAL_MISSES` of them on the executor, in
+        batches) and kept in the cache. Images are read-only."""
+        indices = list(dict.fromkeys(int(k) for k in indices))
+        hits = {k: self._cache[k] for k in indices if k in self._cache}
+        misses = [k for k in indices if k >= self.n_measured and k not in hits]
+        made: dict[int, np.ndarray] = {}
+        batches = iter([misses[i:i + BATCH] for i in range(0, len(misses), BATCH)])
+        pending = set(misses)
+        with self._executor_for(len(misses)) as executor:
+            for k in indices:
+                if k < self.n_measured:
+                    yield k, self.images[k]
+                    continue
+                if k in pending and k not in made:
+                    made = self._synthesise(next(batches), executor)
+                image = made.get(k)
+                if image is None:
+                    image = hits[k]
+                    if k in self._cache:
+                        self._cache.move_to_end(k)
+                yield k, image
+
+    def _synthesise(self, batch: list[int], executor: Executor) -> dict[int, np.ndarray]:
+        results = executor.map(synthesise_direction, batch, self.synthesis_inputs())
+        made = {}
+        for k, (image, shares) in zip(batch, results):
+            image.setflags(write=False)
+            made[k] = image
+            self.shares[k] = shares
+            self._remember(k, image)
+        return made
+
+    def _remember(self, k: int, image: np.ndarray) -> None:
+        if self.cache_size <= 0:
+            return
+        self._cache[k] = image
+        self._cache.move_to_end(k)
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+
+    def _executor_for(self, misses: int):
+        if misses <= SERIAL_MISSES:
+            return SerialExecutor()
+        return open_executor(self.executor, self.config.execution)
+
+    def _blend(self, images: dict, corners: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        from relume.synthesis import interpolate
+
+        if not np.any(weights > DROP_BELOW):      # below a dome's horizon: no information
+            return np.zeros(self.shape, np.float32)
+        return interpolate(images, corners, weights)
+
+    def _layers(self, query: np.ndarray) -> Layers:
+        from relume.synthesis import synthesise_parts
+
+        corners, weights = sphere.barycentric_weights(self.triangulation, query[None])
+        corners, weights = corners[0], weights[0]
+        keep = weights > DROP_BELOW
+        corners, weights = corners[keep], weights[keep]
+        parts = {}
+        for k in (int(c) for c in corners):
+            if k < self.n_measured:
+                d = self.diffuse[k]
+                parts[k] = dict(image=self.images[k], diffuse=d, highlight=self.maps.highlight[k],
+                                lit=d, shadowed=d, sbar=self.maps.lit(k).astype(np.float32))
+                continue
+            p = synthesise_parts(k, self.maps, self.diffuse, self.sbar_measured,
+                                 config=self.config)
+            parts[k] = dict(image=p.image, diffuse=p.diffuse, highlight=p.highlight,
+                            lit=p.reconstruction.lit_part, shadowed=p.reconstruction.shadow_part,
+                            sbar=p.sbar[..., None])
+        for k in parts:
+            parts[k]["sbar"] = np.asarray(parts[k]["sbar"]).reshape(self.shape[:2] + (1,))
+
+        def blend(name):
+            if not len(corners):
+                channels = 1 if name == "sbar" else self.shape[2]
+                return np.zeros(self.shape[:2] + (channels,), np.float32)
+            return self._blend({k: v[name] for k, v in parts.items()}, corners, weights)
+
+        return Layers(image=blend("image"), diffuse=blend("diffuse"),
+                      highlight=blend("highlight"), lit=blend("lit"), shadowed=blend("shadowed"),
+                      sbar=blend("sbar")[..., 0], shadow_trust=self.maps.shadow_trust,
+                      flow_trust=self.maps.flow_trust, corners=corners, weights=weights)
+
+    # --- the bench's facts -----------------------------------------------------------------
+
+    def predict(self, directions: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Images at ``directions`` and the facts the bench reports: shares of pixels
+        extrapolated and regularised over the synthesised images used, counts, trust."""
+        directions = np.atleast_2d(np.asarray(directions, dtype=np.float64))
+        images = self.render(directions)
+        corners, weights = sphere.barycentric_weights(self.triangulation, directions)
+        used = [k for k in _weighted_corners(corners, weights) if k >= self.n_measured]
+        shares = np.asarray([self.shares[k] for k in used if k in self.shares] or [(0.0, 0.0)])
+        info = {"extrapolated_share": float(shares[:, 0].mean()),
+                "regularised_share": float(shares[:, 1].mean()),
+                "synthesised_images": len(used), "dense_directions": self.k,
+                "edge_reports": len(self.maps.reports),
+                "flow_trust": _mean_or_none(self.maps.flow_trust),
+                "shadow_trust": _mean_or_none(self.maps.shadow_trust)}
+        return images, info
+
+    # --- on disk ---------------------------------------------------------------------------
+
+    def save(self, path: str | Path, overwrite: bool = False) -> Path:
+        """Write the model folder (module docstring), atomically. Returns the path."""
+        from relume.capture import atomic_directory
+        from relume.outputs import check_output
+
+        self._fitted()
+        path = check_output(path, overwrite)
+        with atomic_directory(path) as tmp:
+            _write_store(self, tmp / STORE)
+            (tmp / MANIFEST).write_text(json.dumps(self.manifest(), indent=1, sort_keys=True)
+                                        + "\n")
+        return path
+
+    def manifest(self) -> dict:
+        """The content of ``model.json``."""
+        from relume import __version__
+        from relume.pipeline import METHOD_VERSION
+
+        maps = self.maps
+        return {
+            "format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION,
+            "relume_version": __version__, "method_version": METHOD_VERSION,
+            "config": self.config.method_dict(), "input": self.inputs,
+            "names": self.names, "full_sphere": self.full_sphere,
+            "shape": list(self.shape), "tile": TILE,
+            "counts": {"measured": self.n_measured, "dense": self.k},
+            "edge_reports": [{"level": r.level, "ends": [int(e) for e in r.ends],
+                              "direction": int(r.direction), "message": r.message}
+                             for r in maps.reports],
+        }
+
+    def __repr__(self) -> str:
+        if self.maps is None:
+            return "<SuperresModel superres: not fitted>"
+        return (f"<SuperresModel superres: {self.n_measured} measured + "
+                f"{self.k - self.n_measured} synthesised directions of {self.shape}, "
+                f"{len(self._cache)}/{self.cache_size} cached>")
+
+
+def fit_superres(field: ReflectanceField, config: Config | None = None,
+                 executor: Executor | None = None, progress: bool = False) -> SuperresModel:
+    """``SuperresModel(config, executor).fit(field)`` (what ``relight.fit(field, "superres",
+    config=...)`` calls)."""
+    return SuperresModel(config, executor).fit(field, progress=progress)
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------
+
+def _weighted_corners(corners: np.ndarray, weights: np.ndarray) -> list[int]:
+    """The distinct corners with weight, ascending."""
+    return sorted(set(int(k) for k in corners[weights > DROP_BELOW].ravel()))
+
+
+def _fit_settings(config: Config) -> str:
+    """The settings the fitted state depends on: all but priors, output and execution."""
+    return json.dumps({k: v for k, v in config.method_dict().items()
+                       if k not in ("priors", "output")}, sort_keys=True)
+
+
+def fit_key(field: ReflectanceField, config: Config) -> tuple[str, str]:
+    """Two fits with the same key give the same model up to :meth:`SuperresModel.with_config`
+    (the bench fits once for superres and superres-nopriors)."""
+    from relume.pipeline import field_hash
+
+    return field_hash(field), _fit_settings(config)
+
+
+def _measured_sbar(maps, config: Config) -> np.ndarray:
+    from relume.synthesis import measured_blurred_shadows
+
+    return measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours)
+
+
+def _mean_or_none(image: np.ndarray | None) -> float | None:
+    return None if image is None else float(np.mean(image))
+
+
+# ---------------------------------------------------------------------------------------------
+# The store
+# ---------------------------------------------------------------------------------------------
+
+def _image_chunks(shape) -> tuple:
+    return (1, min(TILE, shape[1]), min(TILE, shape[2]), shape[3])
+
+
+def _write_store(model: SuperresModel, path: Path) -> None:
+    import zarr
+
+    maps = model.maps
+    h, w, c = model.shape
+    root = zarr.open_group(str(path), mode="w")
+    root.attrs.update({"format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION})
+    for name, images in (("images", model.images), ("diffuse", model.diffuse)):
+        array = root.create_array(name, shape=images.shape, dtype="float32",
+                                  chunks=_image_chunks(images.shape))
+        for i in range(len(images)):
+            array[i] = images[i]
+    width = (w + 7) // 8
+    lit = root.create_array("lit", shape=(model.k, h, width), dtype="uint8",
+                            chunks=(1, min(TILE, h), min(TILE // 8, width)))
+    for start in range(0, model.k, 256):
+        block = maps.lit_all(np.arange(start, min(start + 256, model.k)))
+        lit[start:start + len(block)] = np.packbits(block, axis=2)
+    layers = maps.highlight
+    offsets = np.cumsum([0] + [len(i) for i in layers.indices]).astype(np.int64)
+    indices = np.concatenate(layers.indices).astype(np.int32) if layers.indices else \
+        np.zeros(0, np.int32)
+    values = np.concatenate(layers.values).astype(np.float32) if layers.values else \
+        np.zeros((0, c), np.float32)
+    root.create_array("highlight_offsets", data=offsets)
+    root.create_array("highlight_indices", data=indices,
+                      chunks=(max(1, min(1 << 18, len(indices))),))
+    root.create_array("highlight_values", data=values,
+                      chunks=(max(1, min(1 << 18, len(values))), c))
+    for name in ("directions", "level", "parents", "triangle", "weights"):
+        root.create_array(name, data=np.asarray(getattr(maps, name)))
+    for name in ("flow_trust", "shadow_trust"):
+        image = getattr(maps, name)
+        if image is not None:
+            root.create_array(name, data=np.asarray(image, np.float32),
+                              chunks=(min(TILE, h), min(TILE, w)))
+
+
+def load_model(path: str | Path, executor: Executor | None = None,
+               cache_images: int | None = None) -> SuperresModel:
+    """Read a model folder written by :meth:`SuperresModel.save` (or ``relume fit``).
+
+    Parameters
+    ----------
+    path : the model folder.
+    executor : runs the synthesis of many images at once (see :class:`SuperresModel`).
+    cache_images : overrides ``execution.cache_images`` (the manifest holds no execution
+        settings: they never change a result).
+
+    Raises
+    ------
+    ModelError
+        Not a model folder, a newer format version or another method version.
+    CaptureError
+        A stored name that is not a plain relative file name
+        (:func:`relume.capture.validate_names`).
+    """
+    path = Path(path)
+    manifest = read_manifest(path)
+    config = _manifest_config(manifest, path)
+    if cache_images is not None:
+        config = config.with_overrides({"execution.cache_images": int(cache_images)})
+    maps, images, diffuse = _read_store(path / STORE, manifest)
+    metadata = {"source": manifest["input"].get("source", ""),
+                "full_sphere": bool(manifest["full_sphere"])}
+    measured = ReflectanceField(images, maps.directions[:len(images)], manifest["names"],
+                                metadata=metadata)
+    return SuperresModel(config, executor).set_fitted(measured, diffuse, maps,
+                                                      dict(manifest["input"]))
+
+
+def is_model(path: str | Path) -> bool:
+    """Whether ``path`` is a model folder (it holds ``model.json``)."""
+    return (Path(path) / MANIFEST).is_file()
+
+
+def read_manifest(path: Path) -> dict:
+    """``model.json`` of a model folder, checked (:func:`load_model`)."""
+    from relume.pipeline import METHOD_VERSION
+
+    file = path / MANIFEST
+    try:
+        manifest = json.loads(file.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ModelError(f"{path}: not a relume model (no {MANIFEST}); make one with "
+                         f"'relume fit CAPTURE -o {path}'") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ModelError(f"{file}: cannot read the model manifest ({error}); refit the model "
+                         "with 'relume fit'") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != MODEL_FORMAT:
+        raise ModelError(f"{file}: not a relume model manifest (format is "
+                         f"{manifest.get('format') if isinstance(manifest, dict) else None!r}, "
+                         f"expected {MODEL_FORMAT!r})")
+    version = manifest.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise ModelError(f"{file}: format_version {version!r} is not a version number; refit "
+                         "the model with 'relume fit'")
+    if version > MODEL_FORMAT_VERSION:
+        raise ModelError(f"{file}: format_version {version} was written by a newer relume "
+                         f"(this one reads up to {MODEL_FORMAT_VERSION}); upgrade relume or "
+                         "refit the model with this one")
+    if manifest.get("method_version") != METHOD_VERSION:
+        raise ModelError(f"{file}: method_version {manifest.get('method_version')!r} differs "
+                         f"from this relume's {METHOD_VERSION}, whose results differ; refit the "
+                         "model with 'relume fit'")
+    _check_manifest_fields(manifest, file)
+    return manifest
+
+
+def _check_manifest_fields(manifest: dict, file: Path) -> None:
+    from relume.capture import validate_names
+
+    names = manifest.get("names")
+    counts = manifest.get("counts")
+    if not isinstance(names, list) or not isinstance(counts, dict) \
+            or counts.get("measured") != len(names):
+        raise ModelError(f"{file}: 'names' must list one name per measured image "
+                         f"(counts.measured); refit the model with 'relume fit'")
+    validate_names(names, file, what="stored name")
+    if not isinstance(manifest.get("input"), dict) or not isinstance(manifest.get("config"), dict):
+        raise ModelError(f"{file}: 'input' and 'config' must be JSON objects; refit the model")
+
+
+def _manifest_config(manifest: dict, path: Path) -> Config:
+    from relume.errors import ConfigError
+
+    try:
+        return Config.from_dict(manifest["config"])
+    except ConfigError as error:
+        raise ModelError(f"{path / MANIFEST}: config: {error}") from None
+
+
+def _read_store(path: Path, manifest: dict):
+    import zarr
+
+    from relume.upsampling import EdgeReport, SparseLayers, UpsampledMaps
+
+    try:
+        root = zarr.open_group(str(path), mode="r")
+        arrays = {name: np.asarray(root[name][...]) for name in root.array_keys()}
+    except Exception as error:  # zarr raises many kinds for a missing or broken store
+        raise ModelError(f"{path}: cannot read the model's arrays ({type(error).__name__}: "
+                         f"{error}); refit the model with 'relume fit'") from None
+    shape = tuple(int(v) for v in manifest["shape"])
+    h, w, _ = shape
+    lit = arrays["lit"]
+    packed = np.concatenate([
+        np.packbits(np.unpackbits(lit[s:s + 256], axis=2, count=w).reshape(-1, h * w), axis=1)
+        for s in range(0, len(lit), 256)])
+    offsets = arrays["highlight_offsets"]
+    indices, values = arrays["highlight_indices"], arrays["highlight_values"]
+    layers = SparseLayers(shape, [indices[a:b] for a, b in zip(offsets[:-1], offsets[1:])],
+                          [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])])
+    reports = [EdgeReport(int(r["level"]), tuple(r["ends"]), int(r["direction"]),
+                          str(r["message"])) for r in manifest.get("edge_reports", [])]
+    maps = UpsampledMaps(arrays["directions"], arrays["level"], arrays["parents"], packed,
+                         layers, shape, arrays["triangle"], arrays["weights"], reports,
+                         arrays.get("flow_trust"), arrays.get("shadow_trust"))
+    return maps, arrays["images"], arrays["diffuse"]
