@@ -16,7 +16,8 @@ from relume.relight import fit
 from relume.config import Config
 from relume.executor import executor_from_config
 from relume.sphere import barycentric_weights
-from relume.synthesis import reconstruct, blurred_shadow, interpolate
+from relume.blurred_shadows import blurred_shadow
+from relume.reconstruction import interpolate, reconstruct
 from relume import evaluate as ev
 case = sys.argv[1]
 d = f'/work/shared/data/synthrti/{case}/'
@@ -39,7 +40,7 @@ for k in needed:
         comp[k] = dict(Dr=model.diffuse[k], Db=model.diffuse[k], Hf=maps.highlight[k], Hb=maps.highlight[k]); continue
     tri, w = maps.triangle[k], maps.weights[k]
     keep = w > 1e-6; c = tri[keep]; ww = w[keep] / w[keep].sum()
-    sk = blurred_shadow(maps, k, cfg.synthesis.shadow_blur_neighbours)
+    sk = blurred_shadow(maps, k, neighbours=cfg.synthesis.shadow_blur_neighbours)
     reco = reconstruct(maps.directions[k], tri, w, sk, sbar, model.diffuse, maps.directions[:n])
     highlights = {int(j): maps.highlight[int(j)] for j in c}
     comp[k] = dict(Dr=reco.image, Db=interpolate(model.diffuse, c, ww), Hf=np.asarray(maps.highlight[k]),

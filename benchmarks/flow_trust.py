@@ -3,7 +3,7 @@
 Isolates the highlight layer: for every test set, the capture is segmented once, then the maps
 are upsampled (2 levels) with the highlight layers from (a) the flow everywhere (the paper),
 (b) the cross-fade everywhere, (c) the flow mixed with the cross-fade by the trust map of
-:func:`relume.upsampling.highlight_flow_trust` for each ``margin``. The test images are
+:func:`relume.validation.highlight_flow_trust` for each ``margin``. The test images are
 ``D`` interpolated barycentrically (no shadow reasoning, so only ``H`` differs between the rows)
 plus the upsampled ``H``, blended on the dense triangulation as the bench's ``superres`` does.
 Linear blending is printed beside them. Level sets are skipped (shadow maps do not enter).
@@ -47,9 +47,9 @@ def load_set(name: str):
 
 def predict_with_highlights(train, test, diffuse, maps) -> np.ndarray:
     """Barycentric ``D`` plus the upsampled ``H`` at every dense corner of the test directions,
-    blended on the dense triangulation (:func:`relume.synthesis.interpolate`)."""
+    blended on the dense triangulation (:func:`relume.reconstruction.interpolate`)."""
     from relume.sphere import barycentric_weights, triangulate
-    from relume.synthesis import interpolate
+    from relume.reconstruction import interpolate
 
     corners, weights = barycentric_weights(triangulate(maps.directions, train.full_sphere),
                                            test.directions)
@@ -69,7 +69,8 @@ def run_set(name: str, margins: list[float], workers: int, evidence: float, sigm
     from relume.executor import executor_from_config
     from relume.relight import fit
     from relume.segmentation import segment_field
-    from relume.upsampling import highlight_flow_trust, upsample_maps
+    from relume.upsampling import upsample_maps
+    from relume.validation import highlight_flow_trust
 
     train, test, is_path = load_set(name)
     executor = executor_from_config(workers=workers)
@@ -82,7 +83,8 @@ def run_set(name: str, margins: list[float], workers: int, evidence: float, sigm
     shape = train.shape[:2]
     variants = [("flow", None), ("cross-fade", np.zeros(shape, np.float32))]
     variants += [(f"trust b={m:g}", highlight_flow_trust(train.directions, seg.diffuse,
-                                                         seg.highlight, train.full_sphere,
+                                                         seg.highlight,
+                                                         full_sphere=train.full_sphere,
                                                          margin=m, evidence=evidence,
                                                          sigma=sigma, executor=executor))
                  for m in margins]
@@ -102,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     import inspect
     import warnings
 
-    from relume.upsampling import highlight_flow_trust
+    from relume.validation import highlight_flow_trust
 
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

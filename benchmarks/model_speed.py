@@ -42,7 +42,7 @@ def relit_from_dense_field(folder: Path, direction: np.ndarray) -> np.ndarray:
     from relume.capture import parse_lp
     from relume.imageio import read_image
     from relume.sphere import barycentric_weights, triangulate
-    from relume.synthesis import interpolate
+    from relume.reconstruction import interpolate
 
     entries = parse_lp(folder / "dirs.lp")
     directions = np.array([e.direction for e in entries])

@@ -1,4 +1,4 @@
-"""Choosing the sharp-shadow trust (:func:`relume.synthesis.sharp_shadow_trust`).
+"""Choosing the sharp-shadow trust (:func:`relume.validation.sharp_shadow_trust`).
 
 For each set, ``superres-nopriors`` with the same segmentation and upsampled maps and only
 ``Sbar_k`` changed: the paper's blur everywhere, the target's own shadow map everywhere, and the
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     import dataclasses
 
     from relume.model import SuperresModel
-    from relume.synthesis import sharp_shadow_trust
+    from relume.validation import sharp_shadow_trust
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sets", default="path,Multi/Object2/material3,Multi/Object2/material7")

@@ -543,8 +543,9 @@ def segment(capture, output, config_file, workers, backend, start_method, overwr
     import time
 
     from relume.config import Config
-    from relume.maps import describe, write_segmentation
+    from relume.figures import describe
     from relume.segmentation import segment_field
+    from relume.segmentation_io import write_segmentation
 
     check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
                   overwrite=overwrite)
@@ -601,7 +602,7 @@ def write_edge_strip(field, seg, ends: tuple[int, int], levels: int, path: Path,
     """Synthesise and draw the maps along one edge (paper section 5) with the flow and level-set
     settings of ``config`` (default the paper's)."""
     from relume.config import DEFAULTS
-    from relume.maps import write_strip
+    from relume.figures import write_strip
     from relume.sphere import angle_between
     from relume.upsampling import edge_strip
 
@@ -669,7 +670,8 @@ def upsample(capture, output, levels, no_priors, fmt, config_file, resume, overw
     sections 4-6)."""
     from relume.config import Config
     from relume.model import is_model, load_model
-    from relume.pipeline import disk_estimate, upsample as run
+    from relume.dense_output import disk_estimate
+    from relume.pipeline import upsample as run
 
     check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
                   overwrite=overwrite)

@@ -290,7 +290,7 @@ class ShadowsConfig(Section):
 @dataclass(frozen=True)
 class FlowConfig(Section):
     """Optical flow of the highlight layers and where to trust it (paper 5.1;
-    :mod:`relume.flow`, :func:`relume.upsampling.highlight_flow_trust`). Also importable as
+    :mod:`relume.flow`, :func:`relume.validation.highlight_flow_trust`). Also importable as
     ``relume.flow.FlowParameters``.
 
     The flow is OpenCV's DIS (MEDIUM preset) followed by the variational refinement of the
@@ -327,7 +327,7 @@ class FlowConfig(Section):
     min_box : smallest side (px) of that box, for the DIS pyramid (32).
     trust_check : measure on the capture where the flow interpolates its highlights better
         than a cross-fade and mix the two accordingly (our addition,
-        :func:`relume.upsampling.highlight_flow_trust`); false: the flow everywhere (paper).
+        :func:`relume.validation.highlight_flow_trust`); false: the flow everywhere (paper).
     trust_sigma : Gaussian blur (px) of the summed validation errors (8).
     trust_sharpness : exponent ``p`` of the trust (4: a soft step).
     trust_margin : factor ``b`` on the flow's error (2; a wrong flow costs more than a right
@@ -335,7 +335,7 @@ class FlowConfig(Section):
     trust_evidence : per-validation error (sRGB units) below which the flow is kept (1e-4;
         0.02 lost the small highlights of SynthRTI material3).
     trust_min_opposition : how nearly opposite (cosine) the two neighbours of a validation
-        direction must lie (0.85; :func:`relume.upsampling.validation_triples`).
+        direction must lie (0.85; :func:`relume.validation.validation_triples`).
     trust_t_range : positions (0-1) of a validation direction on its edge that count
         ([0.25, 0.75]: near-midpoints).
     """
@@ -379,11 +379,12 @@ class LevelSetConfig(Section):
     ----------
     presmooth_sigma : Gaussian smoothing (px) of the binary masks before the evolution (1;
         the evolution needs a gradient across the mask edges).
-    dt : explicit time step (0.5; capped by :func:`relume.levelset.stable_dt`, measured stable
-        up to ``dt max|grad| = 0.54``).
+    dt : explicit time step (0.5; capped by :func:`relume.levelset.stable_dt` at
+        ``dt max|grad| <= 0.5``, just below the measured stability limit 0.54; see
+        docs/decisions.md, "level-set time step").
     tolerance : stop when the mean ``|u - v|`` over the evolving pixels is below it (1e-3).
-    max_iterations : hard limit on the time steps (count; 300, far above the ~50 a 10 px move
-        takes).
+    max_iterations : hard limit on the time steps (count; 300, about twice the ~140 a 10 px
+        move takes at ``dt = 0.5``).
     min_decrease : stop when the mean ``|u - v|`` decreases by less than this relative amount
         in one step (1e-5: it stopped decreasing).
     shrink_limit : a shadow whose blended area is below this share of the mean of its two
@@ -409,8 +410,8 @@ class LevelSetConfig(Section):
 @dataclass(frozen=True)
 class SynthesisConfig(Section):
     """Reconstruction based on shadow maps (paper 6.1; METHOD.md "Synthesis";
-    :func:`relume.synthesis.reconstruct`, :func:`relume.synthesis.sh_extrapolate`,
-    :func:`relume.synthesis.sharp_shadow_trust`).
+    :func:`relume.reconstruction.reconstruct`, :func:`relume.shfit.sh_extrapolate`,
+    :func:`relume.validation.sharp_shadow_trust`).
 
     Attributes
     ----------
@@ -440,12 +441,12 @@ class SynthesisConfig(Section):
     irls_tolerance : IRLS stops once no robust weight moves by more than this (1e-3).
     sharp_shadow_check : measure on the capture where its shadow maps are precise enough to
         mix the hypotheses with the target's own shadow map instead of the blurred one (our
-        addition, :func:`relume.synthesis.sharp_shadow_trust`; +2.5 dB on the analytic scene);
+        addition, :func:`relume.validation.sharp_shadow_trust`; +2.5 dB on the analytic scene);
         false: the blur everywhere (paper).
     sharp_trust_sigma : Gaussian blur (px) of the summed validation errors (8).
     sharp_trust_sharpness : exponent ``p`` of the trust (4).
     sharp_trust_margin : factor ``b`` on the sharp map's error (1.5, favouring the paper's
-        blur; the table of :func:`relume.synthesis.sharp_shadow_trust`).
+        blur; docs/decisions.md, "sharp shadow trust").
     sharp_trust_evidence : per-validation error (sRGB units) below which the blur is kept
         (1e-4).
     sharp_trust_min_opposition : how nearly opposite (cosine) the two neighbours of a
@@ -478,7 +479,7 @@ class SynthesisConfig(Section):
     sharp_trust_t_range: tuple[float, float] = setting((0.4, 0.6), 0.0, 1.0, ordered=True)
 
     def fit_options(self) -> dict:
-        """The keyword arguments of :func:`relume.synthesis.reconstruct` (the SH fit)."""
+        """The keyword arguments of :func:`relume.reconstruction.reconstruct` (the SH fit)."""
         return self.options("sh_neighbours", "min_samples", "min_weight", "robust",
                             "irls_iterations", "max_gain", "bandwidth", "huber_k", "tukey_c",
                             "slope_ridge", "spread_limit", "irls_tolerance")
@@ -487,7 +488,7 @@ class SynthesisConfig(Section):
 @dataclass(frozen=True)
 class PriorsConfig(Section):
     """Regularisation with image-based priors (paper 6.2; METHOD.md "Synthesis";
-    :func:`relume.synthesis.regularise`, :func:`relume.synthesis.prior_sources`).
+    :func:`relume.priors.regularise`, :func:`relume.priors.prior_sources`).
 
     Attributes
     ----------
@@ -522,7 +523,7 @@ class PriorsConfig(Section):
     sources: int = setting(6, 1)
 
     def regularise_options(self) -> dict:
-        """The keyword arguments of :func:`relume.synthesis.regularise` but the seed."""
+        """The keyword arguments of :func:`relume.priors.regularise` but the seed."""
         return {"radius": self.window_radius, "iterations": self.iterations,
                 **self.options("sigma_percentile", "patch_iterations", "search_radius",
                                "locality", "samples", "tile")}

@@ -26,11 +26,13 @@ up-wind scheme; time stepping is explicit Euler. Implementation choices, each me
   stable here: on discs moving 9 px it stayed bounded with a monotonically decreasing
   ``mean |u - v|`` (and the same blend as ``dt = 0.1``) whenever ``dt * max |grad u| <= 0.54``,
   for pre-smoothing sigma 0, 0.5, 1 and 2, and blew up (values far outside [0, 1]) from
-  products of 0.72-1.15 on. With sigma = 1 (``max |grad| = 0.36``) that is stable to
-  ``dt = 1.5`` and unstable at 2, matching METHOD.md's "stable up to dt ~1". ``dt = 0.5`` keeps
-  a factor 3 of margin at a cost of ~130 steps for a 9 px move (a few ms); :func:`stable_dt`
-  caps any requested ``dt`` at ``0.5 / max |grad|`` so sharper inputs stay stable too. No
-  clamping, narrow band or speed normalisation was necessary.
+  products of 0.72-1.15 on. With sigma = 1 (``max |grad| = 0.36``) that is stable up to
+  ``dt = 1.5`` (0.54 / 0.36) and unstable at 2, matching METHOD.md's "stable up to dt ~1".
+  :func:`stable_dt` caps any requested ``dt`` at ``STABILITY_LIMIT / max |grad|`` (0.5, so
+  ``dt <= 1.39`` at sigma = 1) so sharper inputs stay stable too; the default ``dt = 0.5``
+  keeps a factor of about 3 below the cap at a cost of ~130 steps for a 9 px move (a few ms).
+  No clamping, narrow band or speed normalisation was necessary (docs/decisions.md,
+  "level-set time step").
 * Stopping is a convergence test, not a fixed count: the mean ``|u - v|`` over the pixels where
   the smoothed inputs differ falls below ``tolerance``, or stops decreasing (relative decrease
   below ``min_decrease`` in one step), or ``max_iterations`` (300) is reached. The fronts meet
@@ -196,7 +198,7 @@ def stable_dt(u: np.ndarray, v: np.ndarray, dt: float = _BLEND.dt,
     stayed bounded and monotone for ``dt * max|grad u| <= 0.54`` at every pre-smoothing
     sigma in {0, 0.5, 1, 2}, and blew up first at products between 0.72 and 1.15; the cap at
     0.5 keeps every tested case in the stable range. For sigma = 1 (``max |grad| = 0.36``) it
-    allows ``dt <= 1.38``, so the default ``dt = 0.5`` is unaffected.
+    allows ``dt <= 0.5 / 0.36 = 1.39``, so the default ``dt = 0.5`` is unaffected.
     """
     g = max(max_gradient(u), max_gradient(v))
     return float(dt) if g <= 0 else float(min(dt, limit / g))

@@ -53,7 +53,9 @@ from relume.errors import ModelError
 from relume.executor import Executor, SerialExecutor, open_executor
 from relume.field import ReflectanceField
 from relume.relight import RelightingModel, _broadcast_channels
+from relume.report import mean_or_none
 from relume.sphere import DROP_BELOW
+from relume.workfolder import METHOD_VERSION, field_hash, file_hashes
 
 __all__ = ["Layers", "MODEL_FORMAT", "MODEL_FORMAT_VERSION", "SuperresModel", "fit_superres",
            "load_model", "synthesise_direction"]
@@ -147,20 +149,20 @@ class SuperresModel(RelightingModel):
 
     def fit(self, field: ReflectanceField, progress: bool = False) -> "SuperresModel":
         """Segment ``field`` (section 4), upsample its maps and compute the trust maps
-        (section 5, :func:`relume.pipeline.upsample_segmentation`). Returns ``self``."""
-        from relume.pipeline import upsample_segmentation
+        (section 5, :func:`relume.upsampling.upsample_segmentation`). Returns ``self``."""
+        from relume.upsampling import upsample_segmentation
         from relume.segmentation import segment_field
 
         with open_executor(self.executor, self.config.execution) as executor:
             seg = segment_field(field, self.config, progress=progress, executor=executor)
-            maps = upsample_segmentation(field, seg, self.config, executor, progress)
+            maps = upsample_segmentation(field, seg, self.config, executor=executor,
+                                         progress=progress)
         return self.set_fitted(field, seg.diffuse, maps)
 
     def set_fitted(self, field: ReflectanceField, diffuse: np.ndarray, maps,
                    inputs: dict | None = None) -> "SuperresModel":
         """Take the fitted state from its parts: the measured ``field``, its ``D`` and the
         upsampled maps of that field under ``self.config``. Returns ``self``."""
-        from relume.pipeline import field_hash, file_hashes
 
         self.images = np.asarray(field.images, dtype=np.float32)
         self.diffuse = np.asarray(diffuse, dtype=np.float32)
@@ -332,7 +334,7 @@ class SuperresModel(RelightingModel):
         return open_executor(self.executor, self.config.execution)
 
     def _blend(self, images: dict, corners: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        from relume.synthesis import interpolate
+        from relume.reconstruction import interpolate
 
         if not np.any(weights > DROP_BELOW):      # below a dome's horizon: no information
             return np.zeros(self.shape, np.float32)
@@ -385,8 +387,8 @@ class SuperresModel(RelightingModel):
                 "regularised_share": float(shares[:, 1].mean()),
                 "synthesised_images": len(used), "dense_directions": self.k,
                 "edge_reports": len(self.maps.reports),
-                "flow_trust": _mean_or_none(self.maps.flow_trust),
-                "shadow_trust": _mean_or_none(self.maps.shadow_trust)}
+                "flow_trust": mean_or_none(self.maps.flow_trust),
+                "shadow_trust": mean_or_none(self.maps.shadow_trust)}
         return images, info
 
     # --- on disk ---------------------------------------------------------------------------
@@ -407,7 +409,6 @@ class SuperresModel(RelightingModel):
     def manifest(self) -> dict:
         """The content of ``model.json``."""
         from relume import __version__
-        from relume.pipeline import METHOD_VERSION
 
         maps = self.maps
         return {
@@ -455,19 +456,13 @@ def _fit_settings(config: Config) -> str:
 def fit_key(field: ReflectanceField, config: Config) -> tuple[str, str]:
     """Two fits with the same key give the same model up to :meth:`SuperresModel.with_config`
     (the bench fits once for superres and superres-nopriors)."""
-    from relume.pipeline import field_hash
-
     return field_hash(field), _fit_settings(config)
 
 
 def _measured_sbar(maps, config: Config) -> np.ndarray:
-    from relume.synthesis import measured_blurred_shadows
+    from relume.blurred_shadows import measured_blurred_shadows
 
-    return measured_blurred_shadows(maps, config.synthesis.shadow_blur_neighbours)
-
-
-def _mean_or_none(image: np.ndarray | None) -> float | None:
-    return None if image is None else float(np.mean(image))
+    return measured_blurred_shadows(maps, neighbours=config.synthesis.shadow_blur_neighbours)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -556,8 +551,6 @@ def is_model(path: str | Path) -> bool:
 
 def read_manifest(path: Path) -> dict:
     """``model.json`` of a model folder, checked (:func:`load_model`)."""
-    from relume.pipeline import METHOD_VERSION
-
     file = path / MANIFEST
     try:
         manifest = json.loads(file.read_text(encoding="utf-8"))

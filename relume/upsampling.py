@@ -24,8 +24,9 @@ from typing import Iterable
 
 import numpy as np
 
+from relume.config import DEFAULTS, Config
 from relume.executor import Executor, SerialExecutor, counted
-from relume.config import DEFAULTS
+from relume.field import ReflectanceField
 from relume.segmentation import pack_shadow_maps, unpack_shadow_maps
 from relume.sphere import barycentric_weights, edges, normalize, triangulate
 
@@ -101,9 +102,10 @@ class UpsampledMaps:
     weights : (m, 3) float, its barycentric weights (corners below 1e-6 have weight 0).
     reports : the edges whose shadows vanished or shrank in the blend.
     flow_trust : (H, W) float32 weight of the flow against the cross-fade of the highlight
-        layers (:func:`highlight_flow_trust`), or None when the flow was used everywhere.
+        layers (:func:`relume.validation.highlight_flow_trust`), or None when the flow was used
+        everywhere.
     shadow_trust : (H, W) float32 weight of the sharp shadow maps against the blurred ones in
-        synthesis (:func:`relume.synthesis.sharp_shadow_trust`), or None for the blur
+        synthesis (:func:`relume.validation.sharp_shadow_trust`), or None for the blur
         everywhere.
     """
 
@@ -145,8 +147,9 @@ def midpoint_maps(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,
                   flow_trust: np.ndarray | None = None):
     """Shadow map and highlight layer at the midpoint of one edge (paper 5.1 and 5.2).
 
-    ``flow_trust`` (H, W) in [0, 1] (:func:`highlight_flow_trust`) mixes the flow's highlight
-    layer with the cross-fade ``(H_a + H_b) / 2`` per pixel; None uses the flow everywhere.
+    ``flow_trust`` (H, W) in [0, 1] (:func:`relume.validation.highlight_flow_trust`) mixes the
+    flow's highlight layer with the cross-fade ``(H_a + H_b) / 2`` per pixel; None uses the
+    flow everywhere.
 
     Returns ``(lit_k (H, W) bool, highlight_k (H, W, C) float32, info)`` where ``info`` is the
     level-set :class:`~relume.levelset.BlendInfo`.
@@ -167,149 +170,6 @@ def mix_with_cross_fade(flowed: np.ndarray, highlight_a: np.ndarray, highlight_b
     w = np.asarray(trust, dtype=np.float32)[..., None]
     fade = (1.0 - t) * np.asarray(highlight_a, np.float32) + t * np.asarray(highlight_b, np.float32)
     return (w * flowed + (1.0 - w) * fade).astype(np.float32)
-
-
-# ---------------------------------------------------------------------------------------------
-# Where the flow can be trusted: measured on the capture itself
-# ---------------------------------------------------------------------------------------------
-
-def validation_triples(directions: np.ndarray, full_sphere: bool = False,
-                       min_opposition: float = DEFAULTS.flow.trust_min_opposition,
-                       t_range: tuple[float, float] = DEFAULTS.flow.trust_t_range
-                       ) -> list[tuple[int, int, int, float]]:
-    """Measured directions that lie between two of their neighbours, as ``(i, m, j, t)``.
-
-    For every measured ``m``, the pair of its neighbours ``(i, j)`` whose great-circle
-    directions leave ``m`` most nearly opposite (cosine of the angle between the tangents below
-    ``-min_opposition``), with ``m`` at fraction ``t = angle(i, m) / (angle(i, m) +
-    angle(m, j))`` inside ``t_range``: ``m`` then plays the midpoint of an edge ``(i, j)``
-    twice as long as the capture's own edges.
-    """
-    from relume.sphere import angle_between, neighbours
-
-    d = normalize(np.asarray(directions, dtype=np.float64))
-    adjacency = neighbours(triangulate(d, full_sphere=full_sphere))
-    triples = []
-    for m, nbrs in enumerate(adjacency):
-        if len(nbrs) < 2:
-            continue
-        tangent = d[nbrs] - (d[nbrs] @ d[m])[:, None] * d[m]
-        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
-        cosine = tangent @ tangent.T
-        a, b = np.unravel_index(np.argmin(cosine), cosine.shape)
-        if cosine[a, b] > -min_opposition:
-            continue
-        i, j = int(nbrs[a]), int(nbrs[b])
-        t = float(angle_between(d[i], d[m]) / (angle_between(d[i], d[m]) + angle_between(d[m], d[j])))
-        if t_range[0] <= t <= t_range[1]:
-            triples.append((i, m, j, t))
-    return triples
-
-
-def validation_error_sums(task, triples, shape: tuple[int, int], sigma: float,
-                          executor: Executor | None, inputs: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Run ``task(triple, inputs)`` (-> two (H, W) per-pixel error maps of two ways to predict
-    the validation direction) over ``triples`` on ``executor`` (serial when None); returns
-    both error maps summed over the triples in their order and blurred with a Gaussian of
-    ``sigma`` px (float64)."""
-    import cv2
-
-    sums = [np.zeros(shape, np.float64), np.zeros(shape, np.float64)]
-    for errors in (executor or SerialExecutor()).map(task, triples, inputs, chunksize=4):
-        for total, error in zip(sums, errors):
-            total += error
-    return tuple(cv2.GaussianBlur(total, (0, 0), sigma) for total in sums)
-
-
-def _validation_errors(triple, inputs: dict):
-    """Per-pixel sRGB errors of the flow and of the cross-fade at one validation direction."""
-    from relume.color import linear_to_srgb as encode, luminance
-    from relume.flow import interpolate_highlights
-
-    i, m, j, t = triple
-    diffuse, highlight, params = inputs["diffuse"], inputs["highlight"], inputs["params"]
-    h_i, h_j = np.asarray(highlight[i], np.float32), np.asarray(highlight[j], np.float32)
-    d_m = np.asarray(diffuse[m], np.float32)
-    truth = encode(luminance(d_m + np.asarray(highlight[m], np.float32)))
-    flowed = interpolate_highlights(h_i, h_j, params, t=t)
-    fade = (1.0 - t) * h_i + t * h_j
-    return (np.abs(encode(luminance(d_m + flowed)) - truth),
-            np.abs(encode(luminance(d_m + fade)) - truth))
-
-
-def highlight_flow_trust(directions: np.ndarray, diffuse: np.ndarray, highlight: np.ndarray,
-                         full_sphere: bool = False, flow_params=None,
-                         sigma: float = DEFAULTS.flow.trust_sigma,
-                         sharpness: float = DEFAULTS.flow.trust_sharpness,
-                         margin: float = DEFAULTS.flow.trust_margin,
-                         evidence: float = DEFAULTS.flow.trust_evidence,
-                         min_opposition: float = DEFAULTS.flow.trust_min_opposition,
-                         t_range: tuple[float, float] = DEFAULTS.flow.trust_t_range,
-                         executor: Executor | None = None) -> np.ndarray:
-    """Where the optical flow interpolates this capture's highlights better than a cross-fade.
-
-    Our addition to paper 5.1, which assumes the flow always finds the highlight's motion. At
-    sparse domes it often does not (mirror-like metal whose highlights move by more than their
-    size between lights 20 deg apart; measured on SynthRTI Multi/Object2/material7: the flowed
-    highlights cost 2.5 dB against the cross-fade). The capture can tell: every measured
-    direction ``m`` that lies between two of its neighbours (:func:`validation_triples`) is
-    predicted from them, ``D_m + H`` with ``H`` once from the flow and once from the
-    cross-fade, and both are compared with the photograph ``R_m`` (luminance, sRGB-encoded,
-    like the 8-bit metrics). The per-pixel errors summed over all such ``m`` and blurred with a
-    Gaussian of ``sigma`` px give ``E_flow`` and ``E_fade``; the trust is
-
-        ``T = (E_fade^p + e^p) / (E_fade^p + (b E_flow)^p + e^p)``,  ``p = sharpness``,
-        ``b = margin``,
-
-    1 where the flow is much better, 1/2 where the flow's error is ``1 / b`` of the
-    cross-fade's, 0 where the flow is worse, and 1 (the paper's method) where there is no
-    evidence at all (both errors far below ``e = evidence * count``, with ``count`` the number
-    of validation directions; without highlights ``H`` is zero either way). The validation
-    edges are twice as long as the capture's own, so the test is strict: where the flow is
-    only right over short distances the cross-fade takes over. The margin is there because a
-    wrong flow costs more than a right one gains (a misplaced highlight is counted twice, where
-    it is and where it should be). Measured with ``benchmarks/flow_trust.py`` (``D``
-    interpolated, only ``H`` differs; 8-bit PSNR in the highlight region):
-
-    ===========================  =====  ==========  ===================  ===================
-    set                          flow   cross-fade  b = 1.5              b = 2 (default)
-    ===========================  =====  ==========  ===================  ===================
-    SynthRTI M/O2/material3      17.90  21.77       21.23                21.66
-    analytic scene (230 lights)  20.93  19.41       20.15                19.85
-    analytic path                16.96  18.61       17.08                17.30
-    ===========================  =====  ==========  ===================  ===================
-
-    (evidence 1e-4; with evidence 0.02 the small highlights of material3 fell below the
-    floor after the blur and kept the flow: 18.93.) On SynthRTI material7 ``b = 1`` lost
-    0.6 dB overall against the cross-fade, ``b = 1.5`` 0.1 dB.
-
-    Parameters
-    ----------
-    directions : (n, 3) measured light directions.
-    diffuse, highlight : (n, H, W, C) ``D`` and ``H`` of the segmentation.
-    full_sphere : light-stage triangulation.
-    flow_params : :class:`relume.flow.FlowParameters` (defaults when None).
-    sigma : Gaussian blur (px) of the summed errors (default 8).
-    sharpness : exponent ``p`` (default 4).
-    margin : factor ``b`` on the flow's error (default 2).
-    evidence : per-validation error (sRGB units) below which the flow is kept (default 1e-4).
-    min_opposition, t_range : which measured directions validate (:func:`validation_triples`).
-    executor : runs the validation flows (:mod:`relume.executor`; serial when None).
-
-    Returns (H, W) float32 in [0, 1].
-    """
-    triples = validation_triples(directions, full_sphere, min_opposition, t_range)
-    shape = np.asarray(diffuse[0]).shape[:2]
-    if not triples:
-        return np.ones(shape, np.float32)
-    e_flow, e_fade = validation_error_sums(
-        _validation_errors, triples, shape, sigma, executor,
-        dict(diffuse=diffuse, highlight=highlight, params=flow_params))
-    floor = (evidence * len(triples)) ** sharpness
-    fade_p = e_fade ** sharpness
-    flow_p = (margin * e_flow) ** sharpness
-    return ((fade_p + floor) / (fade_p + flow_p + floor)).astype(np.float32)
-
 
 
 def _edge_task(edge: tuple[int, int], inputs: dict):
@@ -357,7 +217,8 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
     only_edges : optional function ``(level, edges (e, 2), directions) -> bool mask`` choosing
         which edges to subdivide (for synthesising only what a rendering needs); default all.
     flow_trust : optional (H, W) weights of the flow against the cross-fade of the highlight
-        layers (:func:`highlight_flow_trust`); None uses the flow everywhere (the paper).
+        layers (:func:`relume.validation.highlight_flow_trust`); None uses the flow everywhere
+        (the paper).
     """
     n, h, w = lit.shape
     layers = SparseLayers(tuple(highlight.shape[1:]))
@@ -374,6 +235,63 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
                         executor or SerialExecutor(), progress, only_edges)
     measured = triangulate(maps.directions[:n], full_sphere=full_sphere)
     maps.triangle, maps.weights = barycentric_weights(measured, maps.directions)
+    return maps
+
+
+def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
+                          executor: Executor | None = None, progress: bool = False
+                          ) -> UpsampledMaps:
+    """Paper section 5 on a segmented field, with the trust maps measured on the capture.
+
+    The flow-trust map of the highlight layers (when ``config.flow.trust_check``;
+    :func:`relume.validation.highlight_flow_trust`), ``config.levels`` rounds of map upsampling
+    (:func:`upsample_maps`), then the trust in sharp shadow maps for synthesis (when
+    ``config.synthesis.sharp_shadow_check``; :func:`relume.validation.sharp_shadow_trust`).
+
+    Parameters
+    ----------
+    field : :class:`relume.field.ReflectanceField`, the measured capture.
+    seg : :class:`relume.segmentation.Segmentation` of ``field`` (``D``, ``H``, ``S``).
+    config : :class:`relume.config.Config`, its ``levels``, ``flow``, ``level_sets`` and
+        ``synthesis`` sections.
+    executor : :class:`relume.executor.Executor` running the tasks (serial when None).
+    progress : bool, show a progress bar per level.
+
+    Returns
+    -------
+    :class:`UpsampledMaps` with ``flow_trust`` and ``shadow_trust`` set where checked.
+
+    References
+    ----------
+    Paper section 5 (5.1 highlights, 5.2 shadows); the trust maps are our additions
+    (docs/decisions.md, "flow trust" and "sharp shadow trust").
+    """
+    from relume.blurred_shadows import measured_blurred_shadows
+    from relume.validation import highlight_flow_trust, sharp_shadow_trust
+
+    flow, synthesis, level_sets = config.flow, config.synthesis, config.level_sets.options()
+    trust = None
+    if flow.trust_check:
+        trust = highlight_flow_trust(
+            field.directions, seg.diffuse, seg.highlight, full_sphere=field.full_sphere,
+            flow_params=flow, sigma=flow.trust_sigma, sharpness=flow.trust_sharpness,
+            margin=flow.trust_margin, evidence=flow.trust_evidence,
+            min_opposition=flow.trust_min_opposition, t_range=flow.trust_t_range,
+            executor=executor)
+    maps = upsample_maps(field.directions, seg.lit, seg.highlight, levels=config.levels,
+                         full_sphere=field.full_sphere, flow_params=flow,
+                         levelset_params=level_sets, executor=executor, progress=progress,
+                         flow_trust=trust)
+    if synthesis.sharp_shadow_check:
+        sbar = measured_blurred_shadows(maps, neighbours=synthesis.shadow_blur_neighbours)
+        maps.shadow_trust = sharp_shadow_trust(
+            field.directions, seg.lit, seg.diffuse, sbar, full_sphere=field.full_sphere,
+            sigma=synthesis.sharp_trust_sigma, sharpness=synthesis.sharp_trust_sharpness,
+            margin=synthesis.sharp_trust_margin, evidence=synthesis.sharp_trust_evidence,
+            t_range=synthesis.sharp_trust_t_range,
+            min_opposition=synthesis.sharp_trust_min_opposition,
+            reconstruct_options=synthesis.fit_options(), levelset_options=level_sets,
+            executor=executor)
     return maps
 
 

@@ -133,7 +133,8 @@ def _default(function, name):
 
 
 def test_function_defaults_are_the_configuration_defaults() -> None:
-    from relume import flow, inpaint, levelset, segmentation, synthesis, upsampling
+    from relume import (blurred_shadows, flow, inpaint, levelset, priors, reconstruction,
+                        segmentation, shfit, upsampling, validation)
 
     d = DEFAULTS
     expected = [
@@ -148,14 +149,14 @@ def test_function_defaults_are_the_configuration_defaults() -> None:
         (levelset.blend_shadow_maps, "presmooth_sigma", d.level_sets.presmooth_sigma),
         (levelset.blend_shadow_maps, "max_iterations", d.level_sets.max_iterations),
         (upsampling.upsample_maps, "levels", d.levels),
-        (upsampling.highlight_flow_trust, "margin", d.flow.trust_margin),
-        (synthesis.blur_neighbours, "neighbours", d.synthesis.shadow_blur_neighbours),
-        (synthesis.measured_blurred_shadows, "neighbours", d.synthesis.shadow_blur_neighbours),
-        (synthesis.reconstruct, "robust", d.synthesis.robust),
-        (synthesis.sh_extrapolate, "tukey_c", d.synthesis.tukey_c),
-        (synthesis.sharp_shadow_trust, "margin", d.synthesis.sharp_trust_margin),
-        (synthesis.regularise, "sigma_percentile", d.priors.sigma_percentile),
-        (synthesis.prior_sources, "count", d.priors.sources),
+        (validation.highlight_flow_trust, "margin", d.flow.trust_margin),
+        (blurred_shadows.blur_neighbours, "neighbours", d.synthesis.shadow_blur_neighbours),
+        (blurred_shadows.measured_blurred_shadows, "neighbours", d.synthesis.shadow_blur_neighbours),
+        (reconstruction.reconstruct, "robust", d.synthesis.robust),
+        (shfit.sh_extrapolate, "tukey_c", d.synthesis.tukey_c),
+        (validation.sharp_shadow_trust, "margin", d.synthesis.sharp_trust_margin),
+        (priors.regularise, "sigma_percentile", d.priors.sigma_percentile),
+        (priors.prior_sources, "count", d.priors.sources),
     ]
     for function, name, value in expected:
         assert _default(function, name) == value, (function.__name__, name)
@@ -216,7 +217,7 @@ def test_the_evaluation_protocol_does_not_follow_the_configuration(monkeypatch) 
 # ---------------------------------------------------------------------------------------------
 
 def test_the_hash_covers_everything_but_the_execution_section() -> None:
-    from relume.pipeline import config_hash
+    from relume.workfolder import config_hash
 
     base = config_hash(DEFAULTS)
     assert config_hash(DEFAULTS.with_overrides({"execution.workers": 7,
@@ -261,18 +262,19 @@ def test_resume_accepts_another_worker_count(small_capture, tmp_path) -> None:
 
 
 def test_resume_refuses_another_method_version(small_capture, tmp_path, monkeypatch) -> None:
-    from relume import pipeline
+    from relume import pipeline, workfolder
 
     out = tmp_path / "dense"
     _interrupted(small_capture, out)
-    monkeypatch.setattr(pipeline, "METHOD_VERSION", pipeline.METHOD_VERSION + 1)
+    monkeypatch.setattr(workfolder, "METHOD_VERSION", workfolder.METHOD_VERSION + 1)
     with pytest.raises(CaptureError, match=r"relume-work: cannot resume: .* method version "
                                            r"\d+, this is version \d+(.|\n)*without --resume"):
         pipeline.upsample(small_capture, out, resume=True, stop_after="segmentation")
 
 
 def test_resume_refuses_an_unreadable_state(small_capture, tmp_path) -> None:
-    from relume.pipeline import WorkFolder, upsample
+    from relume.pipeline import upsample
+    from relume.workfolder import WorkFolder
 
     out = tmp_path / "dense"
     _interrupted(small_capture, out)

@@ -10,7 +10,7 @@ import pytest
 
 from relume.inpaint import fill_holes
 from relume.patches import candidate_centres, patchmatch, random_int, random_key
-from relume.synthesis import regularise
+from relume.priors import regularise
 
 CHI2_9_DOF_999 = 27.88          # 99.9th percentile of chi-square with 9 degrees of freedom
 

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 import relume
 from relume.cli import main
-from relume.maps import load_maps, stem_of
+from relume.segmentation_io import load_maps, stem_of
 from relume.segmentation import segment_field
 from relume.synthetic import default_scene, dome_directions, render, render_field
 

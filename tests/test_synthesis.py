@@ -8,8 +8,11 @@ import pytest
 from scipy.ndimage import binary_dilation
 
 from relume.sphere import barycentric_weights, nearest_directions, real_sh, triangulate
-from relume.synthesis import (blur_neighbours, blurred_shadow, blurred_shadows,
-                              measured_blurred_shadows, reconstruct, regularise, synthesise)
+from relume.blurred_shadows import (blur_neighbours, blurred_shadow, blurred_shadows,
+                                    measured_blurred_shadows)
+from relume.priors import regularise
+from relume.reconstruction import reconstruct
+from relume.synthesis import synthesise
 from relume.synthetic import default_scene, dome_directions, render
 
 
@@ -156,7 +159,7 @@ def test_blurred_shadow_is_mean_of_nearest_maps():
     d = dome_directions(60)
     lit = np.random.default_rng(5).uniform(size=(60, 4, 5)) > 0.5
     maps = _Maps(d, lit, 30)
-    near = blur_neighbours(d, d[[3, 40]], 10)
+    near = blur_neighbours(d, d[[3, 40]], neighbours=10)
     assert near.shape == (2, 10) and near[0, 0] == 3 and near[1, 0] == 40
     expected = lit[near[1]].mean(axis=0)
     np.testing.assert_allclose(blurred_shadow(maps, 40), expected, atol=1e-6)
@@ -229,7 +232,7 @@ def scene_run():
     truth = render(scene, maps.directions[targets],
                    outputs=("images", "penumbra", "highlight"))
     neighbours = 3
-    sbar = measured_blurred_shadows(maps, neighbours)
+    sbar = measured_blurred_shadows(maps, neighbours=neighbours)
     out = {"linear": [], "noprior": [], "prior": []}
     for k in targets:
         tri, w = maps.triangle[k], maps.weights[k]
@@ -265,7 +268,7 @@ def test_synthesise_stats_and_config():
     lit = np.ones((12, 16, 16), bool)
     maps = upsample_maps(d, lit, np.zeros((12, 16, 16, 3), np.float32), levels=1)
     diffuse = np.random.default_rng(8).uniform(0.1, 1, (12, 16, 16, 3)).astype(np.float32)
-    sbar = measured_blurred_shadows(maps, 10)
+    sbar = measured_blurred_shadows(maps, neighbours=10)
     image, stats = synthesise(len(d) + 2, maps, diffuse, sbar, priors=True, config=Config())
     k = len(d) + 2
     expected = sum(wi * diffuse[i] for i, wi in zip(maps.triangle[k], maps.weights[k]))
@@ -296,7 +299,7 @@ def _moving_shadow_edge(jump: bool, size: int = 48):
 
 
 def test_sharp_shadows_trusted_where_the_edge_moves_smoothly_not_where_it_jumps():
-    from relume.synthesis import sharp_shadow_trust
+    from relume.validation import sharp_shadow_trust
 
     trust = {}
     for jump in (False, True):
@@ -310,7 +313,7 @@ def test_sharp_shadows_trusted_where_the_edge_moves_smoothly_not_where_it_jumps(
 
 
 def test_target_shadow_mixes_own_and_blurred_maps_by_the_trust():
-    from relume.synthesis import target_shadow
+    from relume.blurred_shadows import target_shadow
 
     d = dome_directions(30)
     lit = np.random.default_rng(2).uniform(size=(30, 6, 5)) > 0.5

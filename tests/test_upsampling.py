@@ -8,6 +8,7 @@ import pytest
 from relume.executor import ProcessExecutor
 from relume.synthetic import default_scene, dome_directions, render
 from relume import upsampling as up
+from relume import validation
 from relume.upsampling import SparseLayers, edge_strip, upsample_maps
 
 
@@ -122,7 +123,7 @@ def test_validation_triples_lie_between_their_ends():
     from relume.synthetic import ring_directions
 
     directions = ring_directions([30, 45, 60, 75], [12, 12, 12, 12])
-    triples = up.validation_triples(directions)
+    triples = validation.validation_triples(directions)
     assert len(triples) >= 40
     for i, m, j, t in triples:
         assert len({i, m, j}) == 3 and 0.25 <= t <= 0.75
@@ -131,8 +132,8 @@ def test_validation_triples_lie_between_their_ends():
 
 
 def test_flow_trusted_where_highlights_move_smoothly_not_where_they_jump():
-    smooth = up.highlight_flow_trust(*_moving_highlights(teleport=False))
-    jumping = up.highlight_flow_trust(*_moving_highlights(teleport=True))
+    smooth = validation.highlight_flow_trust(*_moving_highlights(teleport=False))
+    jumping = validation.highlight_flow_trust(*_moving_highlights(teleport=True))
     assert smooth.shape == (64, 64) and 0 <= smooth.min() and smooth.max() <= 1
     centre = np.s_[12:52, 12:52]
     assert smooth[centre].mean() > 0.9

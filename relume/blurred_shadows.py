@@ -1,0 +1,139 @@
+"""Blurred shadow maps ``Sbar`` (paper 6.1; METHOD.md "Synthesis").
+
+``Sbar`` of a direction is the mean of the binary shadow maps (1 = lit) of the 10 nearest
+directions of the upsampled set: it says how reliably lit a pixel is around that direction, and
+it is the per-pixel weight of the lit hypothesis against the shadowed one in the reconstruction
+(:mod:`relume.reconstruction`). Where the capture's shadow maps are precise
+(:func:`relume.validation.sharp_shadow_trust`, our addition) the target's ``Sbar_k`` leans
+towards its own binary map (:func:`target_shadow`).
+
+The 10 is the paper's number for its density; see docs/decisions.md, "shadow blur".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from relume.config import DEFAULTS
+from relume.sphere import normalize
+
+__all__ = ["blur_neighbours", "blurred_shadow", "blurred_shadows", "measured_blurred_shadows",
+           "target_shadow"]
+
+#: The defaults: the configuration's ``synthesis`` section.
+_SYNTH = DEFAULTS.synthesis
+
+
+def blur_neighbours(directions: np.ndarray, queries: np.ndarray, *,
+                    neighbours: int = _SYNTH.shadow_blur_neighbours) -> np.ndarray:
+    """Indices of the ``neighbours`` nearest directions of the upsampled set for each query.
+
+    One kd-tree shared by all queries (paper 6.1: "averaging over the 10 nearest light
+    directions"). A query that is itself in the set counts as its own nearest neighbour.
+
+    Parameters
+    ----------
+    directions : (m, 3) the upsampled direction set (``UpsampledMaps.directions``).
+    queries : (q, 3) or (3,) query directions.
+    neighbours : number of directions averaged (paper: 10).
+
+    Returns
+    -------
+    (q, neighbours) int indices into ``directions``.
+
+    References
+    ----------
+    Paper 6.1 ("averaging over the 10 nearest light directions").
+    """
+    d = normalize(directions)
+    k = min(int(neighbours), len(d))
+    if k < 1:
+        raise ValueError(f"neighbours must be >= 1, got {neighbours}")
+    _, idx = cKDTree(d).query(normalize(np.atleast_2d(queries)), k=k)
+    return np.asarray(idx, dtype=np.int64).reshape(-1, k)
+
+
+def _mean_of_maps(maps, nearest: np.ndarray) -> np.ndarray:
+    """Mean of the binary shadow maps ``nearest`` (k,) of ``maps``, as (H, W) float32."""
+    lit = maps.lit_all(np.asarray(nearest))
+    return (lit.sum(axis=0, dtype=np.uint16) / np.float32(len(nearest))).astype(np.float32)
+
+
+def blurred_shadows(maps, queries, *, neighbours: int = _SYNTH.shadow_blur_neighbours,
+                    nearest: np.ndarray | None = None) -> np.ndarray:
+    """Blurred shadow maps ``Sbar`` of several directions (paper 6.1; METHOD.md "Synthesis").
+
+    ``Sbar`` is the mean of the binary shadow maps (1 = lit) of the ``neighbours`` nearest
+    directions of the upsampled set: 1 where the pixel is reliably lit around the direction,
+    0 where it is reliably shadowed, in between near a shadow boundary.
+
+    Parameters
+    ----------
+    maps : relume.upsampling.UpsampledMaps.
+    queries : (q,) int indices into ``maps.directions``, or (q, 3) float directions.
+    neighbours : number of directions averaged (paper: 10).
+    nearest : optional precomputed (q, neighbours) table from :func:`blur_neighbours`.
+
+    Returns
+    -------
+    (q, H, W) float32 in [0, 1].
+
+    References
+    ----------
+    Paper 6.1; METHOD.md "Synthesis".
+    """
+    if nearest is None:
+        q = np.asarray(queries)
+        query_dirs = maps.directions[q] if q.dtype.kind in "iu" else q
+        nearest = blur_neighbours(maps.directions, query_dirs, neighbours=neighbours)
+    h, w = maps.image_shape[:2]
+    out = np.empty((len(nearest), h, w), dtype=np.float32)
+    for i, row in enumerate(nearest):
+        out[i] = _mean_of_maps(maps, row)
+    return out
+
+
+def blurred_shadow(maps, direction_or_index, *,
+                   neighbours: int = _SYNTH.shadow_blur_neighbours) -> np.ndarray:
+    """Blurred shadow map ``Sbar`` of one direction (index into ``maps`` or a (3,) vector).
+
+    See :func:`blurred_shadows`. Returns (H, W) float32.
+    """
+    q = np.asarray(direction_or_index)
+    query = q.reshape(1) if q.ndim == 0 else q.reshape(1, 3)
+    return blurred_shadows(maps, query, neighbours=neighbours)[0]
+
+
+def target_shadow(maps, index: int, *, neighbours: int = _SYNTH.shadow_blur_neighbours
+                  ) -> np.ndarray:
+    """``Sbar_k`` of upsampled direction ``index``: the blurred map, and where
+    ``maps.shadow_trust`` (:func:`relume.validation.sharp_shadow_trust`) trusts the capture's shadow maps,
+    ``T S_k + (1 - T) Sbar_k`` with ``S_k`` the direction's own binary map. (H, W) float32."""
+    blurred = blurred_shadow(maps, index, neighbours=neighbours)
+    if maps.shadow_trust is None:
+        return blurred
+    own = maps.lit(index).astype(np.float32)
+    return (maps.shadow_trust * own + (1.0 - maps.shadow_trust) * blurred).astype(np.float32)
+
+
+def measured_blurred_shadows(maps, *, neighbours: int = _SYNTH.shadow_blur_neighbours
+                             ) -> np.ndarray:
+    """``Sbar`` of every measured direction (the ``Sbar_a, Sbar_b, Sbar_c`` of paper 6.1 that
+    every target needs; compute once per field).
+
+    Parameters
+    ----------
+    maps : relume.upsampling.UpsampledMaps (measured directions first).
+    neighbours : number of directions averaged (paper: 10).
+
+    Returns
+    -------
+    (n, H, W) float32.
+
+    References
+    ----------
+    Paper 6.1 (``Sbar_a, Sbar_b, Sbar_c``).
+    """
+    return blurred_shadows(maps, np.arange(maps.n_measured), neighbours=neighbours)
+
