@@ -33,7 +33,6 @@ from relume.imageio import write_image
 
 GIB = 2 ** 30
 OK, BAD = 0, EXIT_BAD_INPUT
-OUTPUTS = "issue 12 point {}: OUTPUTS"  # rows waiting on the helper that owns outputs
 
 DIRECTIONS = ring_directions(16)   # 16 lights at 40 deg elevation and the zenith
 NAMES = [f"image{i + 1:02d}.png" for i in range(len(DIRECTIONS))]
@@ -261,7 +260,6 @@ class Case:
     says: tuple[str, ...] = ()
     build: Callable[[Path], None] | None = None
     check: Callable[[Path, str], None] | None = None   # (outputs root, output) after the run
-    xfail: str | None = None
     marks: list = field(default_factory=list)
 
 
@@ -521,10 +519,7 @@ CASES = [
 
 
 def _param(case: Case):
-    marks = list(case.marks)
-    if case.xfail:
-        marks.append(pytest.mark.xfail(strict=True, reason=case.xfail))
-    return pytest.param(case, id=f"{case.row:02d} {case.name}", marks=marks)
+    return pytest.param(case, id=f"{case.row:02d} {case.name}", marks=list(case.marks))
 
 
 @pytest.mark.parametrize("case", [_param(c) for c in CASES])
