@@ -45,7 +45,7 @@ STAGES = ("segmentation", "maps", "synthesis")
 # The run
 # ---------------------------------------------------------------------------------------------
 
-def upsample(field: ReflectanceField, output: str | Path, config: Config | None = None,
+def upsample(field: ReflectanceField, output: str | Path, config: Config | None = None, *,
              resume: bool = False, overwrite: bool = False, workers: int | None = None,
              progress: bool = False, echo: Callable[[str], None] = lambda _: None,
              stop_after: str | None = None, executor: Executor | None = None,
@@ -182,7 +182,7 @@ def _load_maps(work: WorkFolder):
 # ---------------------------------------------------------------------------------------------
 
 def predict_superres(train: ReflectanceField, directions: np.ndarray,
-                     config: Config | None = None, workers: int | None = None,
+                     config: Config | None = None, *, workers: int | None = None,
                      executor: Executor | None = None):
     """Predict images at ``directions`` from the upsampled field of ``train`` (paper sections
     4-6), with image-based priors when ``config.priors.enabled``: fits a
