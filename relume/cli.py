@@ -274,7 +274,7 @@ def convert(source, destination, fmt, out_encoding, overwrite, **load_kw):
 
     check_outputs(folders=[destination], inputs={"SOURCE": source}, overwrite=overwrite)
     field = _load(source, command="convert", **load_kw)
-    check_free_space(destination, field_bytes(field, BYTES_PER_VALUE[fmt]),
+    check_free_space(destination, written_bytes(field, BYTES_PER_VALUE[fmt]),
                      f"{field.n} images of {field.shape[1]}x{field.shape[0]} as {fmt}")
     save(field, destination, format=fmt, encoding=out_encoding, overwrite=overwrite, progress=True)
     click.echo(f"wrote {field.n} images to {destination} ({fmt})")
@@ -569,13 +569,12 @@ def segment(capture, output, config_file, workers, backend, start_method, overwr
 BYTES_PER_VALUE = {"exr": 4, "tiff": 4, "zarr": 4, "png16": 2, "jpg": 1}
 
 
-def field_bytes(field, bytes_per_value: int, count: int | None = None) -> int:
-    """The uncompressed size of ``count`` images (default all) of ``field`` at
-    ``bytes_per_value``, plus 4 KiB of headers each: an upper estimate for the free-space
-    check (:func:`relume.outputs.check_free_space`)."""
+def written_bytes(field, bytes_per_value: int) -> int:
+    """The uncompressed size of every image of ``field`` at ``bytes_per_value``, plus 4 KiB of
+    headers each: an upper estimate for the free-space check
+    (:func:`relume.outputs.check_free_space`)."""
     h, w, c = field.shape
-    count = field.n if count is None else count
-    return count * (h * w * c * bytes_per_value + 4096)
+    return field.n * (h * w * c * bytes_per_value + 4096)
 
 
 def segmentation_bytes(field) -> int:
@@ -632,16 +631,11 @@ def fit_command(capture, output, levels, no_priors, config_file, overwrite, work
                 start_method, **load_kw):
     """Fit the superresolution model to CAPTURE (paper sections 4-5) and write it to a folder
     that 'relume relight MODEL' renders at any light."""
-    from relume.config import Config
     from relume.model import fit_superres
-    from relume.outputs import check_outputs
 
     check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
                   overwrite=overwrite)
-    if levels is not None and not 0 <= levels <= 4:
-        raise OptionError(f"--levels {levels} must be between 0 and 4 (e.g. --levels 2)")
-    config = Config.from_file(config_file) if config_file else Config()
-    config = config.with_overrides(upsample_overrides(levels, no_priors, None))
+    config = method_config(config_file, levels, no_priors)
     field = _load(capture, **load_kw)
     with executor_for(config, workers, backend, start_method) as executor:
         model = fit_superres(field, config, executor, progress=True)
@@ -668,19 +662,15 @@ def upsample(capture, output, levels, no_priors, fmt, config_file, resume, overw
              backend, start_method, **load_kw):
     """Upsample CAPTURE (or a MODEL from 'relume fit') to a dense reflectance field (paper
     sections 4-6)."""
-    from relume.config import Config
     from relume.model import is_model, load_model
     from relume.dense_output import disk_estimate
     from relume.pipeline import upsample as run
 
     check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
                   overwrite=overwrite)
-    if levels is not None and not 0 <= levels <= 4:
-        raise OptionError(f"--levels {levels} must be between 0 and 4 (e.g. --levels 2)")
     model = load_model(capture) if is_model(capture) else None
-    config = Config.from_file(config_file) if config_file else \
-        (model.config if model is not None else Config())
-    config = config.with_overrides(upsample_overrides(levels, no_priors, fmt))
+    config = method_config(config_file, levels, no_priors, fmt,
+                           base=None if model is None else model.config)
     if model is not None:   # a fitted model: only the synthesis is left to do
         model = model.with_config(config)
         field = model.measured_field()
@@ -691,6 +681,22 @@ def upsample(capture, output, levels, no_priors, fmt, config_file, resume, overw
         run(field, output, config, resume=resume, overwrite=overwrite, progress=True,
             echo=lambda line: click.echo(line, err=True), executor=executor, model=model)
     click.echo(f"wrote {output}")
+
+
+def method_config(config_file, levels: int | None, no_priors: bool, fmt: str | None = None,
+                  base=None):
+    """The configuration of ``relume fit`` / ``relume upsample``: ``--config FILE`` (else
+    ``base``, a model's own, else the defaults) with ``--levels``, ``--no-priors`` and
+    ``--format`` applied on top."""
+    from relume.config import Config
+
+    if levels is not None and not 0 <= levels <= 4:
+        raise OptionError(f"--levels {levels} must be between 0 and 4 (e.g. --levels 2)")
+    if config_file:
+        config = Config.from_file(config_file)
+    else:
+        config = base if base is not None else Config()
+    return config.with_overrides(upsample_overrides(levels, no_priors, fmt))
 
 
 def upsample_overrides(levels: int | None, no_priors: bool, fmt: str | None) -> dict:

@@ -3,8 +3,6 @@ folders, the image codecs, and lossless round trips."""
 
 from __future__ import annotations
 
-import io
-import warnings
 from pathlib import Path
 
 import cv2
@@ -15,7 +13,7 @@ from PIL import Image
 
 import relume
 from conftest import make_rti_folder, ring_directions, write_png8
-from relume.capture import parse_lp, save
+from relume.capture import save
 from relume.cli import main
 from relume.color import linear_to_srgb, srgb_to_linear
 from relume.errors import OutputError
