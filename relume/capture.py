@@ -2,6 +2,8 @@
 
 ``load(path)`` returns a :class:`~relume.field.ReflectanceField` (METHOD.md, "Data model"):
 linear float32 images, unit light directions, image names, optional mask and metadata.
+``load_into_store(path, store)`` decodes the same capture one image at a time into a zarr store
+and returns the field with its images left on disk, for captures larger than memory.
 ``save(field, path)`` writes an RTI folder (``dirs.lp`` plus 16-bit PNG, EXR, TIFF or JPEG images)
 or a zarr v3 store with one chunk per light and image tile, for fields larger than memory.
 
@@ -13,22 +15,24 @@ and every output is written to a temporary sibling and renamed into place.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from relume.errors import CaptureError, OptionError
+from relume.errors import CaptureError, OptionError, OutputError
 from relume.field import ReflectanceField
 from relume.imageio import (LINEAR_EXTENSIONS, READABLE_EXTENSIONS, WRITE_FORMATS, image_shape,
                             parse_encoding, read_image, write_image)
-from relume.memory import WORKING_SET_FACTORS, check_fits
-from relume.outputs import (NEW, check_output, output_error, remove_if_empty, remove_path,
-                            replace_output, work_folder, writing)
+from relume.memory import TILED_IMAGES_AT_ONCE, WORKING_SET_FACTORS, check_fits, field_bytes
+from relume.outputs import (NEW, check_free_space, check_output, output_error, remove_if_empty,
+                            remove_path, replace_output, work_folder, writing)
 
 NORM_TOLERANCE = 0.01          # warn when |d| is off 1 by more than this
 MAX_SCALE = 4.0                # --scale: beyond 4x the images hold no more detail, only memory
@@ -387,15 +391,21 @@ def check_scale(scale: float | None) -> None:
 
 
 def read_images(paths: list[Path], encoding: str | None, crop=None, scale: float | None = None,
-                progress: bool = False, allow_corrupt: bool = False) -> tuple[np.ndarray, dict]:
+                progress: bool = False, allow_corrupt: bool = False,
+                allocate: Callable[[tuple], Any] | None = None) -> tuple[Any, dict]:
     """Read and check all images of a capture into one ``(n, H, W, C)`` float32 array.
 
     Every image must have the size and channel count of the first; NaN/Inf pixels are errors;
     negative pixels of float images (EXR, HDR, float TIFF) are clamped to 0 with one warning that
     counts them (radiance is never negative: they are the noise of a compressed file).
     EXIF orientation is applied to every image alike; the returned facts say how many were turned.
+
+    ``allocate(shape)`` makes the array the images are written into, one ``array[i] = image`` at
+    a time, once the first image's shape is known (default: a numpy array, ``np.empty``); a
+    zarr array keeps only one decoded image in memory (:func:`load_into_store`).
     """
     check_scale(scale)
+    allocate = allocate or _allocate_in_memory
     stack = None
     facts = {"encodings": set(), "bit_depths": set(), "oriented": [], "notes": []}
     negative = {}
@@ -403,7 +413,7 @@ def read_images(paths: list[Path], encoding: str | None, crop=None, scale: float
         image, info = read_image(path, encoding, allow_corrupt=allow_corrupt)
         image = _crop_and_scale(image, path, crop, scale)
         if stack is None:
-            stack = np.empty((len(paths),) + image.shape, dtype=np.float32)
+            stack = allocate((len(paths),) + image.shape)
             first = path
         elif image.shape != stack.shape[1:]:
             raise CaptureError(f"image is {_describe(image.shape)} but {first.name} is "
@@ -433,6 +443,10 @@ def read_images(paths: list[Path], encoding: str | None, crop=None, scale: float
     return stack, facts
 
 
+def _allocate_in_memory(shape: tuple) -> np.ndarray:
+    return np.empty(shape, dtype=np.float32)
+
+
 def _describe(shape) -> str:
     return f"{shape[1]}x{shape[0]} with {shape[2]} channel(s)"
 
@@ -441,6 +455,83 @@ def _progress(items: list, enabled: bool, label: str) -> Iterable:
     from relume.progress import progress
 
     return progress(items, desc=label, unit="img") if enabled else items
+
+
+# ---------------------------------------------------------------------------------------------
+# Where the decoded images go: memory, or a zarr store on disk
+# ---------------------------------------------------------------------------------------------
+
+class MemorySink:
+    """Decoded images go into one numpy array; a capture whose working set (``factor`` times
+    its float32 size, :data:`relume.memory.WORKING_SET_FACTORS`) would not fit in memory is
+    refused before any image is decoded."""
+
+    def __init__(self, factor: float = WORKING_SET_FACTORS["load"]) -> None:
+        self.factor = factor
+
+    def check(self, shape: tuple[int, int, int, int] | None, source: Path) -> None:
+        """Refuse ``shape`` (``(n, H, W, C)``, None when unknown) if it does not fit."""
+        if shape is not None:
+            check_fits(*shape, self.factor, source)
+
+    def allocate(self, shape: tuple) -> np.ndarray:
+        """The float32 array of all images."""
+        return _allocate_in_memory(shape)
+
+
+class StoreSink:
+    """Decoded images go into the ``images`` array of a new zarr store written in ``folder``
+    (the temporary folder of an :class:`atomic_directory` of ``store``), one image at a time:
+    chunks of one light and ``tile`` x ``tile`` pixels, one shard per light
+    (:func:`light_shards`). A capture larger than the free disk space of ``store`` is refused
+    before any image is decoded; memory is not checked (one image is held at a time)."""
+
+    def __init__(self, folder: Path, store: Path, tile: int) -> None:
+        self.folder, self.store, self.tile = Path(folder), Path(store), tile
+        self.root = None
+
+    def check(self, shape: tuple[int, int, int, int] | None, source: Path) -> None:
+        """Refuse ``shape`` if its float32 size exceeds the free space where ``store`` goes,
+        or if :data:`relume.memory.TILED_IMAGES_AT_ONCE` of its images do not fit in memory."""
+        if shape is not None:
+            n, h, w, c = shape
+            check_fits(TILED_IMAGES_AT_ONCE, h, w, c, 1.0, source)
+            check_free_space(self.store, field_bytes(*shape),
+                             f"{n} images of {w}x{h}x{c} float32 before compression")
+
+    def allocate(self, shape: tuple) -> "_StoreImages":
+        """The store's ``images`` array, created empty (writes report disk errors as an
+        :class:`OutputError` naming ``store``)."""
+        import zarr
+
+        with writing(self.store):
+            self.root = zarr.open_group(str(self.folder), mode="w")
+            images = _create_store_images(self.root, shape, self.tile,
+                                          light_shards(shape, self.tile))
+        return _StoreImages(images, self.store)
+
+
+class _StoreImages:
+    """A zarr array whose reads and writes turn the operating system's refusals into an
+    :class:`OutputError` naming the store (:func:`relume.outputs.writing`), so that they are
+    not taken for an unreadable capture."""
+
+    def __init__(self, array, store: Path) -> None:
+        self.array, self.store = array, store
+
+    shape = property(lambda self: self.array.shape)
+    ndim = property(lambda self: self.array.ndim)
+
+    def __len__(self) -> int:
+        return self.array.shape[0]
+
+    def __getitem__(self, key):
+        with writing(self.store):
+            return self.array[key]
+
+    def __setitem__(self, key, value) -> None:
+        with writing(self.store):
+            self.array[key] = value
 
 
 # ---------------------------------------------------------------------------------------------
@@ -473,17 +564,35 @@ def load(path: str | Path, encoding: str | None = None, scale: float | None = No
         whose working set would exceed the available memory is refused.
     """
     path = Path(path)
+    options = _load_options(path, encoding, scale, crop, full_sphere, folder_order, progress,
+                            allow_corrupt)
+    with _reading_capture(path):
+        return _load_existing(path, flip_y, dict(options, memory_factor=memory_factor))
+
+
+def _load_options(path: Path, encoding, scale, crop, full_sphere, folder_order, progress,
+                  allow_corrupt) -> dict:
+    """The options of :func:`load_rti` and :func:`load_photometric_stereo`, checked, for a
+    capture ``path`` that must exist."""
     if encoding is not None:
         parse_encoding(encoding)
     check_scale(scale)
     if not path.exists():
         raise CaptureError("no such file or folder", path, fix="check the capture path")
-    options = dict(encoding=encoding, scale=scale, crop=parse_crop(crop), full_sphere=full_sphere,
-                   folder_order=folder_order, progress=progress, allow_corrupt=allow_corrupt,
-                   memory_factor=memory_factor)
+    return dict(encoding=encoding, scale=scale, crop=parse_crop(crop), full_sphere=full_sphere,
+                folder_order=folder_order, progress=progress, allow_corrupt=allow_corrupt)
+
+
+@contextmanager
+def _reading_capture(path: Path) -> Iterator[None]:
+    """Context: an ``OSError`` while reading the capture ``path`` (a folder or file the user
+    cannot read) becomes a :class:`CaptureError`; an :class:`OutputError` (a store that cannot
+    be written, :func:`load_into_store`) passes unchanged."""
     try:
-        return _load_existing(path, flip_y, options)
-    except OSError as exc:  # a folder or file the user cannot read
+        yield
+    except OutputError:
+        raise
+    except OSError as exc:
         raise CaptureError(f"cannot read the capture ({exc.strerror or exc})", exc.filename or path,
                            fix="check that its folder and files are readable") from exc
 
@@ -525,18 +634,22 @@ def find_light_file(folder: Path) -> Path:
 
 def load_rti(light_file: Path, encoding=None, scale=None, crop=None, full_sphere=False,
              folder_order=False, progress=False, allow_corrupt=False,
-             memory_factor=WORKING_SET_FACTORS["load"]) -> ReflectanceField:
-    """Load an RTI capture described by an ``.lp`` light file (options as :func:`load`)."""
+             memory_factor=WORKING_SET_FACTORS["load"], sink=None) -> ReflectanceField:
+    """Load an RTI capture described by an ``.lp`` light file (options as :func:`load`).
+    ``sink`` says where the decoded images go (default :class:`MemorySink` of
+    ``memory_factor``; :class:`StoreSink` for :func:`load_into_store`)."""
+    sink = sink or MemorySink(memory_factor)
     folder = light_file.parent
     entries = parse_lp(light_file)
     directions = validate_directions(entries, light_file, full_sphere)
-    check_memory(entries, folder, light_file, folder_order, crop, scale, memory_factor)
+    sink.check(capture_shape(entries, folder, light_file, folder_order, crop, scale), light_file)
     files = match_images(entries, folder, light_file, folder_order)
     sidecar = _read_sidecar(folder)
     if encoding is None and sidecar.get("encoding") and all(
             f.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff") for f in files):
         encoding = sidecar["encoding"]
-    images, facts = read_images(files, encoding, crop, scale, progress, allow_corrupt)
+    images, facts = read_images(files, encoding, crop, scale, progress, allow_corrupt,
+                                sink.allocate)
     names = [f.relative_to(folder).as_posix() for f in files]
     mask = _read_mask(folder / "mask.png", images.shape[1:3], crop, scale)
     metadata = dict(sidecar.get("metadata", {}))
@@ -548,28 +661,60 @@ def check_memory(entries: list[LightEntry], folder: Path, light_file: Path, fold
                  crop, scale: float | None, factor: float) -> None:
     """Refuse, before decoding, a capture whose working set would not fit in memory: estimated
     from the light count and the first image's header (:mod:`relume.memory`)."""
+    MemorySink(factor).check(capture_shape(entries, folder, light_file, folder_order, crop, scale),
+                             light_file)
+
+
+def capture_shape(entries: list[LightEntry], folder: Path, light_file: Path, folder_order: bool,
+                  crop, scale: float | None) -> tuple[int, int, int, int] | None:
+    """The ``(n, H, W, C)`` the capture will load as, from the light count and the first
+    image's header, before any image is decoded; None when the header cannot tell."""
     try:
         first = (image_files(folder)[:1] if folder_order else
                  match_images(entries[:1], folder, light_file))
     except CaptureError:  # reported with all the other names when the images are matched
-        return
+        return None
     shape = image_shape(first[0]) if first else None
     if shape is None:
-        return
+        return None
     height, width, channels = shape
     if crop is not None:
         width, height = min(crop[2], width), min(crop[3], height)
     if scale is not None:
         width, height = max(1, round(width * scale)), max(1, round(height * scale))
-    check_fits(len(entries), height, width, channels, factor, light_file)
+    return len(entries), height, width, channels
+
+
+def shape_on_load(path: str | Path, scale: float | None = None, crop=None,
+                  folder_order: bool = False) -> tuple[int, int, int, int] | None:
+    """The ``(n, H, W, C)`` an RTI capture (folder or ``.lp`` file) or a zarr store will load
+    as, read from its light file and first image header (or the store's array) without
+    decoding an image; None when that cannot be told cheaply (a photometric-stereo folder, an
+    unreadable header, a broken capture: :func:`load` then reports what is wrong)."""
+    path = Path(path)
+    try:
+        if _is_zarr_store(path):
+            import zarr
+
+            return tuple(zarr.open_group(str(path), mode="r")["images"].shape)
+        light_file = path if path.is_file() else find_light_file(path)
+        if light_file.suffix.lower() != ".lp":
+            return None
+        return capture_shape(parse_lp(light_file), light_file.parent, light_file, folder_order,
+                             parse_crop(crop), scale)
+    except (CaptureError, OSError, KeyError, ValueError):
+        return None
 
 
 def load_photometric_stereo(folder: Path, encoding=None, scale=None, crop=None, full_sphere=False,
                             folder_order=False, progress=False, flip_y=False, allow_corrupt=False,
-                            memory_factor=WORKING_SET_FACTORS["load"]) -> ReflectanceField:
+                            memory_factor=WORKING_SET_FACTORS["load"],
+                            sink=None) -> ReflectanceField:
     """Load a DiLiGenT-style folder: ``light_directions.txt``, optional ``light_intensities.txt``
     (per-light RGB scale, divided out), ``filenames.txt`` and ``mask.png``. Images default to
-    linear encoding: photometric-stereo 16-bit images are radiometrically linear."""
+    linear encoding: photometric-stereo 16-bit images are radiometrically linear. ``sink`` as
+    for :func:`load_rti`."""
+    sink = sink or MemorySink(memory_factor)
     light_file = folder / PS_DIRECTIONS
     rows = parse_vector_lines(light_file)
     if flip_y:
@@ -591,9 +736,10 @@ def load_photometric_stereo(folder: Path, encoding=None, scale=None, crop=None, 
         entries = [LightEntry(f.relative_to(folder).as_posix(), v, n)
                    for f, (n, v) in zip(files, rows)]
     directions = validate_directions(entries, light_file, full_sphere)
-    check_memory(entries, folder, light_file, folder_order, crop, scale, memory_factor)
+    sink.check(capture_shape(entries, folder, light_file, folder_order, crop, scale), light_file)
     files = match_images(entries, folder, light_file, folder_order)
-    images, facts = read_images(files, encoding or "linear", crop, scale, progress, allow_corrupt)
+    images, facts = read_images(files, encoding or "linear", crop, scale, progress, allow_corrupt,
+                                sink.allocate)
     intensities = folder / "light_intensities.txt"
     if intensities.is_file():
         images = _divide_intensities(images, intensities)
@@ -603,7 +749,9 @@ def load_photometric_stereo(folder: Path, encoding=None, scale=None, crop=None, 
     return ReflectanceField(images, directions, names, mask, metadata)
 
 
-def _divide_intensities(images: np.ndarray, path: Path) -> np.ndarray:
+def _divide_intensities(images, path: Path):
+    """Divide each image by its light's intensity, one image at a time (so that images on disk,
+    a :class:`StoreSink`'s, are read and written once more, never all held)."""
     rows = parse_vector_lines(path)
     if len(rows) != len(images):
         raise CaptureError(f"{len(rows)} intensity lines for {len(images)} lights", path,
@@ -615,7 +763,8 @@ def _divide_intensities(images: np.ndarray, path: Path) -> np.ndarray:
                                fix="write positive per-channel intensities")
     if images.shape[3] == 1:
         scale = scale.mean(axis=1, keepdims=True)
-    images /= scale[:, None, None, :]
+    for i, light_scale in enumerate(scale):
+        images[i] /= light_scale
     return images
 
 
@@ -742,23 +891,102 @@ def _check_finite_pixels(images: np.ndarray, names: list[str], path: Path) -> No
                                fix="repair the source capture and write the store again")
 
 
-def save_zarr(field: ReflectanceField, path: Path, tile: int = 256) -> None:
+def save_zarr(field: ReflectanceField, path: Path, tile: int = 256,
+              shards: tuple[int, int, int, int] | None = None) -> None:
     """Write a zarr v3 store: ``images`` (n, H, W, C) float32, one chunk per light and
-    ``tile`` x ``tile`` image tile; directions, names and metadata as attributes."""
+    ``tile`` x ``tile`` image tile; directions, names and metadata as attributes.
+
+    ``shards`` (e.g. :func:`light_shards`) groups the chunks into shard files (zarr v3
+    sharding; each a multiple of the chunk shape); by default every chunk is its own file."""
     import zarr
 
-    n, h, w, c = (field.n,) + field.shape
     with atomic_directory(path) as tmp:
         root = zarr.open_group(str(tmp), mode="w")
-        root.attrs.update({"format": ZARR_TAG, "version": 1,
-                           "directions": field.directions.tolist(), "names": field.names,
-                           "metadata": _json_safe(field.metadata)})
-        images = root.create_array("images", shape=(n, h, w, c), dtype="float32",
-                                   chunks=(1, min(tile, h), min(tile, w), c))
-        for i in range(n):
+        _write_store_attributes(root, field)
+        images = _create_store_images(root, (field.n,) + field.shape, tile, shards)
+        for i in range(field.n):
             images[i] = np.asarray(field.images[i], dtype=np.float32)
-        if field.mask is not None:
-            root.create_array("mask", data=np.asarray(field.mask, dtype=bool))
+        _write_store_mask(root, field.mask)
+
+
+def store_chunks(shape: tuple, tile: int) -> tuple[int, int, int, int]:
+    """The chunk of a store's ``images`` of ``shape`` (n, H, W, C): one light, ``tile`` x
+    ``tile`` pixels (less for a smaller image), all channels."""
+    n, h, w, c = shape
+    return 1, min(tile, h), min(tile, w), c
+
+
+def light_shards(shape: tuple, tile: int) -> tuple[int, int, int, int]:
+    """One shard per light image: the image's size rounded up to whole chunks
+    (:func:`store_chunks`), so a store of ``n`` images is ``n`` shard files. zarr (3.1) accepts
+    shards larger than the array; the edge chunks are stored like those of unsharded arrays."""
+    _, chunk_h, chunk_w, c = store_chunks(shape, tile)
+    h, w = shape[1], shape[2]
+    return 1, math.ceil(h / chunk_h) * chunk_h, math.ceil(w / chunk_w) * chunk_w, c
+
+
+def _create_store_images(root, shape: tuple, tile: int, shards: tuple | None):
+    """The empty float32 ``images`` array of a store (chunks :func:`store_chunks`)."""
+    return root.create_array("images", shape=tuple(shape), dtype="float32",
+                             chunks=store_chunks(shape, tile), shards=shards)
+
+
+def _write_store_attributes(root, field: ReflectanceField) -> None:
+    """The attributes that make a zarr group a relume store: tag, version, directions, names,
+    metadata."""
+    root.attrs.update({"format": ZARR_TAG, "version": 1,
+                       "directions": field.directions.tolist(), "names": field.names,
+                       "metadata": _json_safe(field.metadata)})
+
+
+def _write_store_mask(root, mask: np.ndarray | None) -> None:
+    if mask is not None:
+        root.create_array("mask", data=np.asarray(mask, dtype=bool))
+
+
+def load_into_store(path: str | Path, store: str | Path, tile: int = 512,
+                    encoding: str | None = None, scale: float | None = None,
+                    crop: str | tuple | None = None, full_sphere: bool = False,
+                    folder_order: bool = False, flip_y: bool = False, progress: bool = False,
+                    allow_corrupt: bool = False) -> ReflectanceField:
+    """Load a capture into a new zarr v3 store at ``store``, one image at a time, and return it
+    as a field whose ``images`` stay on disk (the lazy zarr array of ``load_zarr(store,
+    lazy=True)``): for captures larger than memory (``relume upsample`` works on it tile by
+    tile).
+
+    ``path`` and the options are those of :func:`load`, with the same checks and errors; only
+    the memory check is for :data:`relume.memory.TILED_IMAGES_AT_ONCE` images, not all of
+    them (one decoded image is held at a time); and a capture
+    whose float32 size exceeds the free disk space at ``store`` is refused
+    (:class:`OutputError`) before any image is decoded. The store is the one :func:`save_zarr`
+    writes, with ``tile`` x ``tile`` chunks and one shard file per light
+    (:func:`light_shards`); it appears complete or not at all. ``store`` must not exist (or be
+    an empty folder): an existing one is refused with an :class:`OutputError`, the caller
+    removes it. The returned metadata is the capture's, as :func:`load` gives it (``source``
+    is the capture's light file, not the store).
+
+    A ``path`` that is already a relume zarr store is returned as ``load_zarr(path,
+    lazy=True)`` and nothing is written (``store`` and the image options are not used).
+    """
+    path = Path(path)
+    options = _load_options(path, encoding, scale, crop, full_sphere, folder_order, progress,
+                            allow_corrupt)
+    if _is_zarr_store(path):
+        return load_zarr(path, lazy=True, full_sphere=full_sphere)
+    if isinstance(tile, bool) or not isinstance(tile, (int, np.integer)) or tile < 1:
+        raise OptionError(f"tile {tile!r} must be a whole number of pixels >= 1 (e.g. 512)")
+    store = check_output(store)
+    with atomic_directory(store) as folder:
+        sink = StoreSink(folder, store, int(tile))
+        with _reading_capture(path):
+            field = _load_existing(path, flip_y, dict(options, sink=sink))
+        validate_names(field.names, what="image name")
+        with writing(store):
+            _write_store_attributes(sink.root, field)
+            _write_store_mask(sink.root, field.mask)
+    stored = load_zarr(store, lazy=True, full_sphere=full_sphere)
+    stored.metadata = field.metadata
+    return stored
 
 
 def _json_safe(value):

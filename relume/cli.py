@@ -12,9 +12,11 @@ import functools
 import json
 import math
 import os
+import re
 import sys
 import traceback
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import click
@@ -891,37 +893,124 @@ def fit_command(capture, output, levels, no_priors, config_file, overwrite, work
 @click.option("--dtype", type=click.Choice(["float32", "float16"]), default=None,
               help="Floats of the exr and zarr output (overrides output.dtype; float16 halves "
                    "the size, the error it costs is printed).")
+@click.option("--tile-size", type=int, default=None,
+              help="Side in pixels of the spatial tiles a larger capture is processed in, a "
+                   "multiple of 64 (overrides tiling.tile_size, default 512; 0 = whole images, "
+                   "the paper). Part of the result.")
+@click.option("--memory-limit", default=None, metavar="SIZE",
+              help="Memory the tiles may use together, e.g. 8G or 1500M (overrides "
+                   "execution.memory_limit): bounds how many tiles run at once, never the "
+                   "result.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of the same inputs.")
 @click.option("--overwrite", is_flag=True,
               help="Replace OUTPUT if it exists (an empty folder needs no --overwrite).")
 @execution_options
 @handle_errors(interrupted="interrupted: rerun the same command with --resume to continue "
-                           "from the finished stages")
-def upsample(capture, output, levels, no_priors, fmt, dtype, config_file, resume, overwrite,
-             workers, backend, start_method, scheduler, **load_kw):
+                           "from the finished stages (and, tiled, the finished tiles)")
+def upsample(capture, output, levels, no_priors, fmt, dtype, tile_size, memory_limit,
+             config_file, resume, overwrite, workers, backend, start_method, scheduler,
+             **load_kw):
     """Upsample CAPTURE (or a MODEL from 'relume fit') to a dense reflectance field (paper
     sections 4-6)."""
     from relume.model import is_model, load_model
-    from relume.dense_output import disk_estimate
-    from relume.pipeline import upsample as run
 
     check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
                   overwrite=overwrite)
     model = load_model(capture) if is_model(capture) else None
     config = method_config(config_file, levels, no_priors, fmt,
                            base=None if model is None else model.config)
-    if dtype is not None:
-        config = config.with_overrides({"output.dtype": dtype})
+    config = config.with_overrides(_tiling_overrides(dtype, tile_size, memory_limit))
     if model is not None:   # a fitted model: only the synthesis is left to do
         model = model.with_config(config)
-        field = model.measured_field()
+        run_upsample(model.measured_field(), output, config, resume, overwrite, model,
+                     (workers, backend, start_method, scheduler))
     else:
-        field = _load(capture, command="upsample", **load_kw)
+        with loaded_for_upsample(capture, output, config, load_kw) as field:
+            run_upsample(field, output, config, resume, overwrite, None,
+                         (workers, backend, start_method, scheduler))
+    click.echo(f"wrote {output}")
+
+
+def run_upsample(field, output, config, resume, overwrite, model, execution) -> None:
+    """The run of ``relume upsample`` once the capture is loaded: the disk check, the tiles'
+    memory estimate and the executor (``execution``: the CLI's workers, backend, start method
+    and scheduler)."""
+    from relume.dense_output import disk_estimate
+    from relume.pipeline import upsample as run
+    from relume.tiling import tile_workers
+
     check_free_space(output, *disk_estimate(field, config))
+    workers, backend, start_method, scheduler = execution
+    if model is None and config.tiling.tiles_image(*field.shape[:2]):
+        if scheduler is None:
+            workers = tile_workers(field.n, field.shape[2], config, workers)
+        echo_tile_estimate(field, config, workers)
     with executor_for(config, workers, backend, start_method, scheduler) as executor:
         run(field, output, config, resume=resume, overwrite=overwrite, progress=True,
             echo=lambda line: click.echo(line, err=True), executor=executor, model=model)
-    click.echo(f"wrote {output}")
+
+
+def _tiling_overrides(dtype, tile_size, memory_limit) -> dict:
+    """The configuration keys of ``--dtype``, ``--tile-size`` and ``--memory-limit``."""
+    overrides = {}
+    if dtype is not None:
+        overrides["output.dtype"] = dtype
+    if tile_size is not None:
+        overrides["tiling.tile_size"] = tile_size
+    if memory_limit is not None:
+        overrides["execution.memory_limit"] = parse_memory_size(memory_limit)
+    return overrides
+
+
+MEMORY_UNITS = {"K": 2 ** -10, "M": 1, "G": 2 ** 10, "T": 2 ** 20}
+
+
+def parse_memory_size(text: str) -> int:
+    """``--memory-limit`` text (``8G``, ``1500M``, ``2GiB``, ``512MB``; binary units) in MiB."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([KMGT])(?:i?B)?\s*", text, re.IGNORECASE)
+    if match is None or float(match.group(1)) <= 0:
+        raise OptionError(f"--memory-limit {text!r} is not a memory size (e.g. --memory-limit 8G "
+                          "or --memory-limit 1500M)")
+    return max(1, int(float(match.group(1)) * MEMORY_UNITS[match.group(2).upper()]))
+
+
+def echo_tile_estimate(field, config, workers) -> None:
+    """Say before a tiled run how it is split and how much memory its tiles need (issue 14,
+    item 5): the estimate depends on the tile size and the tiles at once, not the image."""
+    from relume.memory import GIB
+    from relume.tiling import tile_count, tile_memory_bytes
+
+    each = tile_memory_bytes(field.n, field.shape[2], config)
+    at_once = workers if isinstance(workers, int) and workers > 0 else 1
+    click.echo(f"tiles: {tile_count(*field.shape[:2], config)} of "
+               f"{config.tiling.tile_size} px with a {config.tiling.halo} px halo; about "
+               f"{each / GIB:.1f} GiB each, {at_once} at once: about "
+               f"{each * at_once / GIB:.1f} GiB in all", err=True)
+
+
+@contextmanager
+def loaded_for_upsample(capture, output, config, load_kw: dict):
+    """The capture of ``relume upsample``: in memory, or -- when it is larger than one tile
+    (``config.tiling``) -- decoded one image at a time into a zarr store beside the output
+    (:func:`relume.capture.load_into_store`), so that memory never holds the whole field; the
+    store is removed when the run ends, however it ends (a resumed run decodes again)."""
+    from relume.capture import load_into_store, shape_on_load
+    from relume.dense_output import disk_estimate_of
+    from relume.outputs import remove_path, work_folder
+
+    shape = shape_on_load(capture, load_kw.get("scale"), load_kw.get("crop"),
+                          load_kw.get("folder_order", False))
+    if shape is None or not config.tiling.tiles_image(*shape[1:3]):
+        yield _load(capture, command="upsample", **load_kw)
+        return
+    check_free_space(output, *disk_estimate_of(shape, config))   # before hours of decoding
+    store = work_folder(output).with_name(work_folder(output).name + "-capture.zarr")
+    remove_path(store)
+    try:
+        yield load_into_store(capture, store, tile=config.tiling.tile_size, progress=True,
+                              **load_kw)
+    finally:
+        remove_path(store)
 
 
 def method_config(config_file, levels: int | None, no_priors: bool, fmt: str | None = None,

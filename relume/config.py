@@ -20,6 +20,7 @@ normals       photometric-stereo normals and shading-based shadow labels (issue 
 reflectance   the capture's own spatially varying reflectance model (issue 13)
 mixing        the per-pixel mixing of predictors by leave-one-out validation (issue 13)
 output        what is written (format)
+tiling        the spatial tiles a large capture is processed in (issue 14)
 execution     how the work is spread over cores; never changes a result byte
 ============  =========================================================================
 
@@ -643,6 +644,54 @@ class OutputConfig(Section):
 
 
 @dataclass(frozen=True)
+class TilingConfig(Section):
+    """The spatial tiles ``relume upsample`` processes a large capture in (issue 14; our
+    addition: the paper works on whole images). Part of a result's hash: a tile sees only its
+    own pixels and a halo around them, so the tile grid can change a result (measured by
+    ``benchmarks/scale.py``, row ``tiled-vs-untiled-1mp``); how many tiles run at once
+    (``execution.memory_limit``, ``--memory-limit``) never does.
+
+    Attributes
+    ----------
+    tile_size : side of a tile in pixels, a multiple of 64; 0 processes the whole image at
+        once (the paper). Default 512: a tile of a 60-light capture then needs about 1.5 GB,
+        and a capture of up to 512 x 512 pixels (every SynthRTI case, the gilded icon) is one
+        tile, computed exactly as untiled.
+    halo : pixels read around a tile on every side, a multiple of 64 (default 64). It
+        must cover the reach of every stage at the tile's border: hole filling's source margin
+        (4 windows of 7 px) around a highlight, the priors' window plus search radius (17 px),
+        the level sets' narrow band and the optical flow's displacement between neighbouring
+        lights. The parts of a stage that look further (the highlight masks with their
+        largest-component rule, the exemplar choice of hole filling and its locality scale)
+        are computed once over the whole image and handed to every tile.
+    """
+
+    key: ClassVar[str] = "tiling"
+
+    tile_size: int = setting(512, 0)
+    halo: int = setting(64, 0)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("tile_size", "halo"):
+            value = getattr(self, name)
+            if value % TILE_ALIGNMENT:
+                raise ConfigError(f"tiling.{name} = {value} must be a multiple of "
+                                  f"{TILE_ALIGNMENT} (e.g. {TILE_ALIGNMENT * max(1, round(value / TILE_ALIGNMENT))}): "
+                                  "tiles start on the grid the coarse levels of the patch "
+                                  "searches draw their random numbers on")
+
+    def tiles_image(self, height: int, width: int) -> bool:
+        """Whether an image of this size is split into more than one tile."""
+        return self.tile_size > 0 and max(height, width) > self.tile_size
+
+
+#: Tiles and halos are multiples of this (the hole filling's pyramid keys its random draws
+#: by position on each level's grid, and the priors search 64-pixel boxes).
+TILE_ALIGNMENT = 64
+
+
+@dataclass(frozen=True)
 class ExecutionConfig(Section):
     """How the work is spread over cores (our addition; :mod:`relume.executor`). None of it
     changes a result byte, so it is left out of the resume hash and of ``field.json``.
@@ -664,6 +713,9 @@ class ExecutionConfig(Section):
         like the others here: every image depends only on its own direction, so the cache
         changes the speed and the memory (about ``H W C 4`` bytes an image: 256 images of
         453x211 RGB are 290 MB), never a result byte.
+    memory_limit : memory (MiB) the tiles of ``relume upsample`` may use together; it bounds
+        how many tiles run at once (at least one; 0: as many as there are workers). Never
+        changes a result byte (issue 14, ``--memory-limit``).
     """
 
     key: ClassVar[str] = "execution"
@@ -673,6 +725,7 @@ class ExecutionConfig(Section):
     start_method: str = setting("auto", choices=("auto", "spawn", "fork", "forkserver"))
     scheduler: str | None = setting(None)
     cache_images: int = setting(256, 0)
+    memory_limit: int = setting(0, 0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -866,7 +919,7 @@ class Config(Section):
     seed : seed of every random choice (the patch searches of hole filling and priors), for
         byte-identical reruns; 0-2^32-1.
     segmentation, hole_filling, shadows, flow, level_sets, synthesis, priors, normals,
-    reflectance, mixing, output, execution, export : the sections (see their classes).
+    reflectance, mixing, output, tiling, execution, export : the sections (see their classes).
     """
 
     levels: int = setting(2, 0, 4)
@@ -882,6 +935,7 @@ class Config(Section):
     reflectance: ReflectanceConfig = field(default_factory=ReflectanceConfig)
     mixing: MixingConfig = field(default_factory=MixingConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    tiling: TilingConfig = field(default_factory=TilingConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
 

@@ -24,8 +24,9 @@ from relume.outputs import remove_if_empty, work_folder
 from relume.report import mean_or_none
 from relume.workfolder import METHOD_VERSION, WorkFolder, field_hash, file_hashes
 
-__all__ = ["FORMATS", "disk_estimate", "exr_folder_to_zarr", "field_description",
-           "finalise", "output_names", "synthesise_all", "synthesised_names"]
+__all__ = ["FORMATS", "disk_estimate", "disk_estimate_of", "exr_folder_to_zarr", "field_description",
+           "finalise", "finalise_store", "output_names", "synthesise_all",
+           "synthesised_names"]
 
 FORMATS = {"exr": ".exr", "png16": ".png", "zarr": ".exr"}
 
@@ -178,18 +179,34 @@ def float16_error(images: np.ndarray, headroom: float = 1.0) -> tuple[float, flo
 
 
 def disk_estimate(field: ReflectanceField, config: Config) -> tuple[int, str]:
+    """:func:`disk_estimate_of` the field's light count and image shape."""
+    return disk_estimate_of((field.n,) + field.shape, config)
+
+
+def disk_estimate_of(shape: tuple[int, int, int, int], config: Config) -> tuple[int, str]:
     """An upper estimate of the disk space ``upsample`` needs, and what it counts: at most
     ``n * 4**levels`` directions (a subdivision round adds one direction per edge, and a
     triangulation has fewer than 3 edges per direction), each an uncompressed image (4 bytes a
     value for EXR, 2 for 16-bit PNG and float16, twice for zarr, which is made from an EXR folder), plus the
-    work folder's maps (about 4 bytes a pixel per direction and 8 a value per measured light)."""
-    h, w, c = field.shape
-    dense = field.n * 4 ** config.levels
+    work folder's maps (about 4 bytes a pixel per direction and 8 a value per measured light).
+    A tiled run (:mod:`relume.tiling`) keeps no maps but its zarr stores instead. ``shape``
+    is the capture's (n, H, W, C)."""
+    n, h, w, c = shape
+    dense = n * 4 ** config.levels
     fmt = config.output.format
     value = 2 if fmt == "png16" or config.output.dtype == "float16" else 4
     image = h * w * c * value + 4096
+    if config.tiling.tiles_image(h, w):
+        # the tiles write one zarr store (the output, or the source of the EXR/PNG images),
+        # the highlight masks (1 byte a pixel and light) and the decoded capture's store
+        store_value = value if fmt == "zarr" else 4
+        images = dense * (h * w * c * store_value + 4096) + (0 if fmt == "zarr" else
+                                                               dense * image)
+        work = n * h * w * (1 + c * 4)
+        return images + work, (f"at most {dense} images of {w}x{h} as {fmt}, the tiles' "
+                               "store, the highlight masks and the decoded capture")
     images = dense * image * (2 if fmt == "zarr" else 1)
-    work = dense * h * w * 4 + field.n * h * w * c * 8
+    work = dense * h * w * 4 + n * h * w * c * 8
     return images + work, (f"at most {dense} images of {w}x{h} as {fmt}, and the maps of the "
                            "work folder")
 
@@ -213,6 +230,46 @@ def finalise(field: ReflectanceField, maps, work: WorkFolder, output: Path, conf
         exr_folder_to_zarr(folder, output, overwrite, dtype=config.output.dtype)
     else:
         replace_directory(folder, output)
+    shutil.rmtree(work.path, ignore_errors=True)
+
+
+def finalise_store(field: ReflectanceField, lights, work: WorkFolder, store: Path,
+                   output: Path, config: Config, overwrite: bool) -> None:
+    """Complete the dense field of a tiled run (:mod:`relume.tiling`), whose images are in
+    the zarr ``store`` of the work folder: with ``output.format`` ``zarr`` the store itself
+    becomes ``output`` (its attributes those :func:`exr_folder_to_zarr` writes); otherwise
+    its images are written into ``capture/`` one at a time and :func:`finalise` completes it
+    as for an untiled run. ``lights`` is the run's :class:`relume.tiling.DenseLights`."""
+    import zarr
+
+    from relume.capture import ZARR_TAG
+    from relume.imageio import write_image
+    from relume.outputs import replace_output, sync_tree
+
+    count = len(lights.directions) - field.n
+    if config.output.format != "zarr":
+        folder, suffix = work.path / "capture", FORMATS[config.output.format]
+        names = output_names(field, count, suffix)
+        images = zarr.open_group(str(store), mode="r")["images"]
+        half = config.output.dtype == "float16"
+        for k, name in enumerate(names):
+            if not (folder / name).is_file():
+                image = field.images[k] if k < field.n else images[k]
+                write_image(folder / name, np.asarray(image, np.float32),
+                            encoding=_encoding(config), temp_dir=work.temp, exr_half=half)
+        remove_if_empty(work.temp)
+        finalise(field, lights, work, output, config, overwrite)
+        return
+    names = output_names(field, count, FORMATS["zarr"])
+    description = field_description(field, lights, config, names)
+    root = zarr.open_group(str(store), mode="r+")
+    root.attrs.update({"format": ZARR_TAG, "version": 1,
+                       "directions": np.asarray(lights.directions).tolist(), "names": names,
+                       "metadata": {"encoding": "linear", "upsampled": True,
+                                    "field": {k: v for k, v in description.items()
+                                              if k != "lights"}}})
+    sync_tree(store)
+    replace_output(store, output)
     shutil.rmtree(work.path, ignore_errors=True)
 
 

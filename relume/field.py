@@ -51,9 +51,10 @@ class ReflectanceField:
             self.images = self.images[..., None]
         if self.images.ndim != 4:
             raise ValueError(f"images must be (n, H, W, C), got shape {self.images.shape}")
-        if len(self.images) != len(self.directions) or len(self.names) != len(self.directions):
+        # shape[0], not len(): a lazy zarr array has no len()
+        if self.images.shape[0] != len(self.directions) or len(self.names) != len(self.directions):
             raise ValueError(
-                f"{len(self.images)} images, {len(self.directions)} directions and "
+                f"{self.images.shape[0]} images, {len(self.directions)} directions and "
                 f"{len(self.names)} names: they must agree"
             )
         self.names = list(self.names)

@@ -49,7 +49,9 @@ def fill_holes(image: np.ndarray, hole: np.ndarray, exemplars: np.ndarray | None
                sigma_percentile: float = _FILL.sigma_percentile,
                locality: float = _FILL.locality, source_margin: int | None = _FILL.source_margin,
                seed: int = 0, telea_radius: float = _FILL.telea_radius,
-               image_index: int = 0) -> np.ndarray:
+               image_index: int = 0, origin: tuple[int, int] = (0, 0),
+               known_variance: float | None = None,
+               image_area: int | None = None) -> np.ndarray:
     """Fill ``hole`` with texture from the image and the exemplars (paper section 4.1, after
     Wexler et al. 2004; the iteration is the one of paper section 6.2, eq. 3).
 
@@ -81,6 +83,12 @@ def fill_holes(image: np.ndarray, hole: np.ndarray, exemplars: np.ndarray | None
     telea_radius : neighbourhood radius (px) of the Telea fill that starts the coarsest level
         (:func:`diffusion_fill`). Default 3.
     image_index : which image of the capture is filled (in the key of the draws). Default 0.
+    origin : where ``image`` starts in the whole image when it is a tile of it (issue 14):
+        added to the positions that key the draws, so a pixel draws the same numbers in a
+        tile as in the whole image. Default (0, 0).
+    known_variance, image_area : the whole image's ``V`` (above) and pixel count when
+        ``image`` is a tile of it, so the locality term is the one of the whole image.
+        Default: measured on ``image``.
 
     Returns
     -------
@@ -91,19 +99,29 @@ def fill_holes(image: np.ndarray, hole: np.ndarray, exemplars: np.ndarray | None
     out = image.copy()
     if not hole.any():
         return out[..., 0] if grey else out
-    known = ~hole & np.isfinite(image).all(axis=-1)
-    variance = float(image[known].var(axis=0).sum()) if known.any() else 0.0
+    variance = known_pixel_variance(image, hole) if known_variance is None else known_variance
     locality_abs = float(locality) * variance
+    area = float(hole.size if image_area is None else image_area)
     for ys, xs, own in _hole_groups(hole, radius, source_margin):
         fill = hole[ys, xs]
-        loc = locality_abs * fill.size / float(hole.size)   # patchmatch divides by crop area
+        loc = locality_abs * fill.size / area   # patchmatch divides by crop area
         result = _fill_crop(sources[:, ys, xs], valid[:, ys, xs], fill, radius, levels,
                             iterations_per_level, search_iterations, sigma_percentile, loc,
-                            seed, image_index, (ys.start, xs.start),
+                            seed, image_index, (origin[0] + ys.start, origin[1] + xs.start),
                             telea_radius=telea_radius)
         region = out[ys, xs]          # a view: writes go to ``out``
         region[own] = result[own]
     return out[..., 0] if grey else out
+
+
+def known_pixel_variance(image: np.ndarray, hole: np.ndarray) -> float:
+    """``V`` of :func:`fill_holes`: the summed channel variance of the finite pixels of
+    ``image`` (H, W, C) outside ``hole``; 0 when there are none."""
+    image = np.asarray(image, dtype=np.float32)
+    if image.ndim == 2:
+        image = image[..., None]
+    known = ~np.asarray(hole, dtype=bool) & np.isfinite(image).all(axis=-1)
+    return float(image[known].var(axis=0).sum()) if known.any() else 0.0
 
 
 def _check_inputs(image, hole, exemplars, exemplar_valid):

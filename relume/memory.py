@@ -39,6 +39,11 @@ WORKING_SET_FACTORS = {
     "upsample": 7.0,
 }
 
+#: Images of a capture the whole-image stage of a tiled run holds at once (the image, its
+#: luminance, the reference strip, the mask and the component labels; relume.tiling): a
+#: capture decoded into a store must fit this many images in memory, not all of them.
+TILED_IMAGES_AT_ONCE = 4
+
 
 def available_bytes() -> int | None:
     """Memory the system can give without swapping (``MemAvailable`` of ``/proc/meminfo``, else

@@ -120,12 +120,15 @@ class Layers:
 def synthesise_direction(index: int, inputs: dict):
     """Synthesise dense direction ``index`` (paper section 6; a task of the executor).
 
-    ``inputs`` is :meth:`SuperresModel.synthesis_inputs`. Returns the image (H, W, C) float32
+    ``inputs`` is :meth:`SuperresModel.synthesis_inputs` (its optional
+    ``regularise_options``: extra arguments of :func:`relume.priors.regularise`, such as a
+    spatial tile's ``origin``). Returns the image (H, W, C) float32
     and the shares of its pixels extrapolated and regularised."""
     from relume.synthesis import synthesise
 
     s = inputs
-    image, stats = synthesise(index, s["maps"], s["diffuse"], s["sbar"], config=s["config"])
+    image, stats = synthesise(index, s["maps"], s["diffuse"], s["sbar"], config=s["config"],
+                              regularise_options=s.get("regularise_options"))
     return mixed(image, index, s), (stats.extrapolated_share, stats.regularised_share)
 
 

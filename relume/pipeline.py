@@ -12,6 +12,10 @@ Stages, each finished one kept in a work folder beside the output so a killed ru
    with image-based priors, plus its highlight layer (section 6), streamed to disk one image
    at a time (:func:`relume.dense_output.synthesise_all`).
 
+A capture larger than one spatial tile (``config.tiling``) runs the three stages tile by tile
+instead (:mod:`relume.tiling`), its work folder holding zarr stores and one result file per
+finished tile.
+
 What is written is described in :mod:`relume.dense_output`; what the run did
 (:class:`relume.report.RunSummary`) goes to the log only, so a rerun with the same inputs and
 seed gives byte-identical files. This module also holds the bench's ``superres`` predictor
@@ -36,6 +40,7 @@ from relume.field import ReflectanceField
 from relume.outputs import check_output, sync_tree
 from relume.report import RunSummary, mean_or_none
 from relume.workfolder import WorkFolder, config_hash, field_hash
+from relume.tiling import tile_workers
 
 __all__ = ["STAGES", "predict_superres", "upsample", "upsample_model"]
 
@@ -65,7 +70,9 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
     resume : continue an interrupted run of the same inputs and configuration.
     overwrite : replace an existing ``output`` (an empty folder is replaced without it).
     workers : workers for hole filling, map upsampling and synthesis (overrides
-        ``config.execution.workers``).
+        ``config.execution.workers``); for a capture larger than one tile
+        (``config.tiling``), at most as many as ``config.execution.memory_limit`` allows
+        (:func:`relume.tiling.tile_workers`).
     executor : runs those tasks (:mod:`relume.executor`); default one made from
         ``config.execution`` (and ``workers``) for this run.
     stop_after : stop after this stage (tests use it to simulate an interruption).
@@ -73,6 +80,8 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
         (:func:`upsample_model`): its segmentation and maps stand for the first two stages.
     """
     config = config or Config()
+    if executor is None and model is None and config.tiling.tiles_image(*field.shape[:2]):
+        workers = tile_workers(field.n, field.shape[2], config, workers)
     with open_executor(executor, config.execution, workers) as executor:
         return _upsample(field, output, config, resume, overwrite, executor, progress, echo,
                          stop_after, model)
@@ -104,6 +113,9 @@ def _upsample(field, output, config: Config, resume, overwrite, executor: Execut
     work = WorkFolder.for_output(output)
     work.open(field_hash(field), config_hash(config), resume)
     summary = RunSummary(measured=field.n)
+    if model is None and config.tiling.tiles_image(*field.shape[:2]):
+        return _upsample_tiled(field, output, config, executor, progress, echo, stop_after,
+                               work, summary, overwrite)
 
     seg = model if model is not None else _stage(   # the model holds the segmentation's D
         work, "segmentation", summary, echo,
@@ -133,6 +145,22 @@ def _upsample(field, output, config: Config, resume, overwrite, executor: Execut
         return summary
     work.finish("synthesis")
     finalise(field, maps, work, output, config, overwrite)
+    for line in summary.lines():
+        echo(line)
+    return summary
+
+
+def _upsample_tiled(field, output, config, executor, progress, echo, stop_after, work,
+                    summary, overwrite) -> RunSummary:
+    """Stages 1-3 per spatial tile (:mod:`relume.tiling`), for a capture larger than one
+    tile."""
+    from relume.dense_output import finalise_store
+    from relume.tiling import DENSE_STORE, upsample_tiled
+
+    lights = upsample_tiled(field, work, config, executor, summary, progress, echo, stop_after)
+    if lights is None:
+        return summary
+    finalise_store(field, lights, work, work.path / DENSE_STORE, output, config, overwrite)
     for line in summary.lines():
         echo(line)
     return summary

@@ -42,7 +42,8 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
                patch_iterations: int = _PRIORS.patch_iterations,
                search_radius: int | None = _PRIORS.search_radius,
                locality: float = _PRIORS.locality, samples: int = _PRIORS.samples,
-               tile: int = _PRIORS.tile, image: int = 0) -> np.ndarray:
+               tile: int = _PRIORS.tile, image: int = 0,
+               origin: tuple[int, int] = (0, 0)) -> np.ndarray:
     """Regularisation with image-based priors (paper 6.2; METHOD.md "Synthesis").
 
     Wexler et al.'s iterations restricted to ``uncertain``: every window of radius ``radius``
@@ -87,6 +88,8 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
     samples : random-search tries per radius (see :func:`relume.patches.patchmatch`).
     tile : tile size of the search.
     image : which image of the synthesised set this is (the key of the random draws).
+    origin : where ``estimate`` starts in the whole image when it is a spatial tile of it
+        (issue 14): added to the positions that key the draws.
 
     Returns
     -------
@@ -123,7 +126,7 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
         for core, box in boxes:
             nnf = _search_tile(current, sources, centres, core, box, index, ys, xs, radius,
                                patch_iterations, per_px2, search_radius, samples, seed, image,
-                               it)
+                               it, origin)
             sel = nnf.matched
             oy, ox = box[0].start, box[1].start
             for full, part in ((index, nnf.index), (dist, nnf.distance), (scale, nnf.scale)):
@@ -138,7 +141,8 @@ def regularise(estimate: np.ndarray, uncertain: np.ndarray, diffuse_neighbours: 
 
 
 def _search_tile(current, sources, centres, core, box, index, ys, xs, radius, iterations,
-                 per_px2, search_radius, samples, seed, image, pass_index) -> NNF:
+                 per_px2, search_radius, samples, seed, image, pass_index,
+                 origin=(0, 0)) -> NNF:
     """PatchMatch of the centres in one tile core, within the tile's padded box (draws keyed
     by the box's origin in the image, so a pixel draws the same numbers in any tiling)."""
     oy, ox = box[0].start, box[1].start
@@ -152,7 +156,8 @@ def _search_tile(current, sources, centres, core, box, index, ys, xs, radius, it
     return patchmatch(target, sources[:, box[0], box[1]], radius=radius,
                       iterations=iterations, target_mask=mask, locality=per_px2 * bh * bw,
                       scale_invariant=True, search_radius=int(search_radius), seed=seed,
-                      init=init, samples=samples, image=image, origin=(oy, ox),
+                      init=init, samples=samples, image=image,
+                      origin=(origin[0] + oy, origin[1] + ox),
                       pass_index=pass_index)
 
 

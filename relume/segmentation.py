@@ -541,16 +541,17 @@ def separate_highlight(images: np.ndarray, masks: np.ndarray, index: int, exempl
 
 def _separate_task(task: tuple, inputs: dict) -> tuple[np.ndarray, np.ndarray]:
     """:func:`separate_highlight` of one image (a task of the executor)."""
-    index, exemplars, seed = task
+    index, exemplars, seed, whole_image = task
     return separate_highlight(inputs["images"], inputs["masks"], index, exemplars,
-                              inputs["fill_options"], seed)
+                              {**inputs["fill_options"], **whole_image}, seed)
 
 
 def separate_highlights(images: np.ndarray, masks: np.ndarray, directions: np.ndarray,
                         full_sphere: bool = False, fill_options: dict | None = None,
                         seed: int = 0, executor=None, progress: bool = False,
                         exemplar_images: int = _FILL.exemplar_images,
-                        exemplar_candidates: int = _FILL.exemplar_candidates
+                        exemplar_candidates: int = _FILL.exemplar_candidates,
+                        context: "SegmentationContext | None" = None
                         ) -> tuple[np.ndarray, np.ndarray]:
     """``D`` and ``H`` of every image (paper 4.1), image by image, as the tasks of
     ``executor`` (:mod:`relume.executor`; serial when None).
@@ -559,25 +560,124 @@ def separate_highlights(images: np.ndarray, masks: np.ndarray, directions: np.nd
     (:func:`relume.inpaint.fill_holes`), so the result does not depend on the executor.
     ``fill_options`` are keyword arguments of :func:`relume.inpaint.fill_holes` (default the
     configuration's ``hole_filling``); ``exemplar_images`` and ``exemplar_candidates`` those of
-    :func:`exemplar_neighbours`.
+    :func:`exemplar_neighbours`. ``context`` (:class:`SegmentationContext`): ``images`` are a
+    spatial tile of the capture, and the exemplars, the locality scale and the position of
+    the draws are the whole image's.
     """
     diffuse = np.empty(images.shape, dtype=np.float32)
     highlight = np.empty(images.shape, dtype=np.float32)
-    tasks = [(i, nbrs, seed) for i, nbrs in
-             enumerate(exemplar_neighbours(directions, masks, exemplar_images,
-                                           exemplar_candidates))]
+    if context is None:
+        exemplars = exemplar_neighbours(directions, masks, exemplar_images, exemplar_candidates)
+        whole = [{} for _ in exemplars]
+    else:
+        exemplars, whole = context.exemplars, context.fill_options()
+    tasks = [(i, nbrs, seed, whole[i]) for i, nbrs in enumerate(exemplars)]
     from relume.executor import SerialExecutor
 
-    inputs = dict(images=images, masks=masks, fill_options=fill_options)
+    inputs = dict(images=images, masks=masks,
+                  fill_options=_FILL.fill_options() if fill_options is None else fill_options)
     bar = _progress_bar(len(tasks), progress, "highlight separation")
     try:
         results = (executor or SerialExecutor()).map(_separate_task, tasks, inputs, chunksize=4)
-        for (i, _, _), (d, h) in zip(tasks, results):
+        for (i, *_), (d, h) in zip(tasks, results):
             diffuse[i], highlight[i] = d, h
             bar.update()
     finally:
         bar.close()
     return diffuse, highlight
+
+
+# --------------------------------------------------------------------------------------------
+# What a spatial tile takes from the whole image (issue 14)
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SegmentationContext:
+    """The parts of the segmentation that look at the whole image, computed once over it and
+    handed to every spatial tile (issue 14), so that a tile segments its pixels as the whole
+    image would.
+
+    Attributes
+    ----------
+    masks : (n, h, w) bool highlight masks (:func:`highlight_masks` of the whole image: its
+        largest-component rule sees whole components), cropped to the tile (any array-like
+        indexable by image, e.g. a zarr array, for the whole image).
+    exemplars : for every light, the lights lending it exemplars (:func:`exemplar_neighbours`
+        over the whole masks).
+    variances : (n,) the whole image's known-pixel variance ``V`` of each light (the scale of
+        hole filling's locality term, :func:`relume.inpaint.known_pixel_variance`).
+    image_area : pixels of the whole image.
+    origin : (row, column) of the tile's first pixel in the whole image.
+    """
+
+    masks: object
+    exemplars: list
+    variances: np.ndarray
+    image_area: int
+    origin: tuple[int, int] = (0, 0)
+
+    def crop(self, rows: slice, cols: slice) -> "SegmentationContext":
+        """The context of the tile ``rows`` x ``cols`` of the whole image (masks read now)."""
+        masks = np.asarray(self.masks[:, rows, cols], dtype=bool)
+        return SegmentationContext(masks, self.exemplars, self.variances, self.image_area,
+                                   (rows.start or 0, cols.start or 0))
+
+    def fill_options(self) -> list[dict]:
+        """Per light, the keyword arguments of :func:`relume.inpaint.fill_holes` that make a
+        tile's hole filling the whole image's."""
+        return [{"origin": tuple(int(v) for v in self.origin), "known_variance": float(v),
+                 "image_area": int(self.image_area)} for v in self.variances]
+
+
+def whole_image_context(images, directions: np.ndarray, config=None, full_sphere: bool = False,
+                        masks_out=None, progress: bool = False) -> SegmentationContext:
+    """:class:`SegmentationContext` of a whole capture, one image in memory at a time: the
+    reference ``P`` in strips, the highlight masks image by image (written into ``masks_out``,
+    an (n, H, W) bool array-like such as a zarr array; default a new array), the exemplar
+    choice and the known-pixel variances (paper 4.1 with METHOD.md; issue 14).
+
+    ``images`` is (n, H, W, C), an array or a lazy array-like (a zarr array).
+    """
+    from relume.inpaint import known_pixel_variance
+    from relume.progress import progress as progress_of
+
+    config = config or DEFAULTS
+    seg, fill = config.segmentation, config.hole_filling
+    n, height, width = images.shape[:3]
+    # strips of 128 rows: a quarter of a store's 512-row chunks decoded per read, and about
+    # 0.6 GB of a 6000-pixel-wide, 60-light capture in memory
+    reference = reference_image(images, seg.reference_quantile, rows_per_chunk=128)
+    masks = np.empty((n, height, width), bool) if masks_out is None else masks_out
+    variances = np.zeros(n)
+    bar = progress_of(total=n, desc="highlight masks", unit="img", enabled=progress)
+    try:
+        for i in range(n):
+            image = np.asarray(images[i], dtype=np.float32)
+            mask = highlight_masks(image[None], reference, f_highlight=seg.f_highlight,
+                                   p_floor=seg.highlight_p_floor, dilation=seg.highlight_dilation,
+                                   saturation=seg.saturation, max_area=seg.max_highlight_area)[0]
+            masks[i] = mask
+            variances[i] = known_pixel_variance(image, mask)
+            bar.update()
+    finally:
+        bar.close()
+    exemplars = exemplar_neighbours(directions, _ImageByImage(masks), fill.exemplar_images,
+                                    fill.exemplar_candidates)
+    return SegmentationContext(masks, exemplars, variances, height * width)
+
+
+class _ImageByImage:
+    """An (n, ...) array-like read one image at a time as numpy (zarr arrays give numpy per
+    index already; this keeps :func:`exemplar_neighbours` independent of the store)."""
+
+    def __init__(self, array):
+        self.array = array
+
+    def __getitem__(self, index):
+        return np.asarray(self.array[index], dtype=bool)
+
+    def __len__(self):
+        return len(self.array)
 
 
 def _progress_bar(total: int, enabled: bool, label: str):
@@ -587,7 +687,7 @@ def _progress_bar(total: int, enabled: bool, label: str):
 
 
 def segment_field(field, config=None, workers: int | None = None, progress: bool = False,
-                  executor=None) -> Segmentation:
+                  executor=None, context: SegmentationContext | None = None) -> Segmentation:
     """Segment a reflectance field (paper section 4, METHOD.md "Segmentation").
 
     ``P`` (rank quantile), highlight masks (``f_highlight`` over ``max(P, p_floor)``, dilated),
@@ -605,22 +705,30 @@ def segment_field(field, config=None, workers: int | None = None, progress: bool
     progress : show progress bars
     executor : runs the hole filling (:mod:`relume.executor`); default one made from
         ``config.execution`` (and ``workers``) for this call
+    context : ``field`` is a spatial tile of a larger capture, and this
+        :class:`SegmentationContext` (:meth:`SegmentationContext.crop` of
+        :func:`whole_image_context`) holds the highlight masks and what hole filling takes
+        from the whole image (issue 14); the reference ``P`` returned is then the tile's own.
     """
     from relume.executor import open_executor
 
     config = config or DEFAULTS
     seg, fill, shadows = config.segmentation, config.hole_filling, config.shadows
     reference = reference_image(field.images, seg.reference_quantile)
-    masks = highlight_masks(field.images, reference, f_highlight=seg.f_highlight,
-                            p_floor=seg.highlight_p_floor, dilation=seg.highlight_dilation,
-                            saturation=seg.saturation, max_area=seg.max_highlight_area)
+    if context is not None:
+        masks = np.asarray(context.masks, dtype=bool)
+    else:
+        masks = highlight_masks(field.images, reference, f_highlight=seg.f_highlight,
+                                p_floor=seg.highlight_p_floor, dilation=seg.highlight_dilation,
+                                saturation=seg.saturation, max_area=seg.max_highlight_area)
     with open_executor(executor, config.execution, workers) as executor:
         diffuse, highlight = separate_highlights(field.images, masks, field.directions,
                                                  field.full_sphere, fill.fill_options(),
                                                  seed=config.seed, executor=executor,
                                                  progress=progress,
                                                  exemplar_images=fill.exemplar_images,
-                                                 exemplar_candidates=fill.exemplar_candidates)
+                                                 exemplar_candidates=fill.exemplar_candidates,
+                                                 context=context)
     lit = shadow_maps(diffuse, field.directions, f_lit=shadows.f_lit,
                       spacing_deg=shadows.f_lit_spacing_deg, quantile=seg.reference_quantile,
                       presmooth_sigma=shadows.presmooth_sigma, full_sphere=field.full_sphere,

@@ -299,12 +299,8 @@ def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_par
                     levelset_params, executor: Executor, progress: bool, only_edges) -> None:
     from relume.progress import progress as progress_of
 
-    tri = triangulate(maps.directions, full_sphere=full_sphere)
-    pairs = edges(tri)
-    if only_edges is not None:
-        pairs = pairs[np.asarray(only_edges(level, pairs, maps.directions), dtype=bool)]
+    pairs, midpoints = _next_level(maps.directions, full_sphere, level, only_edges)
     start = len(maps.directions)
-    midpoints = normalize(maps.directions[pairs[:, 0]] + maps.directions[pairs[:, 1]])
     inputs = dict(maps=maps, flow=flow_params, levelset=levelset_params)
     bar = progress_of(total=len(pairs), desc=f"level {level} edges", unit="edge",
                       enabled=progress)
@@ -325,6 +321,33 @@ def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_par
     maps.directions = np.concatenate([maps.directions, midpoints])
     maps.level = np.concatenate([maps.level, np.full(len(pairs), level)])
     maps.parents = np.concatenate([maps.parents, pairs.astype(int)])
+
+
+def _next_level(directions: np.ndarray, full_sphere: bool, level: int, only_edges=None):
+    """The edges of the triangulation of ``directions`` that subdivision round ``level``
+    splits (all, or those ``only_edges`` chooses) and their normalised midpoints."""
+    pairs = edges(triangulate(directions, full_sphere=full_sphere))
+    if only_edges is not None:
+        pairs = pairs[np.asarray(only_edges(level, pairs, directions), dtype=bool)]
+    return pairs, normalize(directions[pairs[:, 0]] + directions[pairs[:, 1]])
+
+
+def dense_lights(directions: np.ndarray, levels: int = DEFAULTS.levels,
+                 full_sphere: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The directions :func:`upsample_maps` makes, without any maps (paper section 5): the
+    measured ones, then the midpoints of every round in the order the rounds make them.
+
+    Returns ``(directions (m, 3), level (m,), parents (m, 2))`` as in :class:`UpsampledMaps`.
+    """
+    out = normalize(np.asarray(directions, dtype=np.float64))
+    level = np.zeros(len(out), int)
+    parents = -np.ones((len(out), 2), int)
+    for round_ in range(1, levels + 1):
+        pairs, midpoints = _next_level(out, full_sphere, round_)
+        out = np.concatenate([out, midpoints])
+        level = np.concatenate([level, np.full(len(pairs), round_)])
+        parents = np.concatenate([parents, pairs.astype(int)])
+    return out, level, parents
 
 
 def edge_strip(lit_a: np.ndarray, lit_b: np.ndarray, highlight_a: np.ndarray,

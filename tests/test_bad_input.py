@@ -390,8 +390,12 @@ CASES = [
     Case(26, "--scale -1", INFO + ["--scale", "-1"], BAD, ("--scale",)),
     Case(26, "--scale nan", INFO + ["--scale", "nan"], BAD, ("--scale",)),
     Case(27, "--scale 16", INFO + ["--scale", "16"], BAD, ("--scale", "(0, 4]")),
-    Case(27, "--scale 4 of large images", ["upsample", "{cap}", "-o", "{out}", "--scale", "4"], BAD,
+    Case(27, "--scale 4 of large images", ["upsample", "{cap}", "-o", "{out}", "--scale", "4",
+                                           "--tile-size", "0"], BAD,
          ("dirs.lp", "GiB of memory", "--scale", "--crop"), big_first_image),
+    Case(27, "--scale 4 of large images, tiled", ["upsample", "{cap}", "-o", "{out}", "--scale",
+                                                  "4"], BAD,
+         ("{out}", "of disk space", "--scale", "--crop"), big_first_image),
     # -- relight --------------------------------------------------------------------------------
     Case(28, "--light of 2 values", RELIGHT + ["--light", "0.3,0.2"], BAD, ("--light",)),
     Case(28, "--light 0,0,0", RELIGHT + ["--light", "0,0,0"], BAD, ("--light",)),

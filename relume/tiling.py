@@ -1,0 +1,367 @@
+"""Spatial tiles: ``relume upsample`` of a capture larger than one tile (issue 14).
+
+The paper's method works on whole images; a 24 MP x 60-light capture is 17 GB as float32,
+more than a laptop holds. Above ``tiling.tile_size`` pixels per side the upsampling runs per
+spatial tile instead:
+
+1. ``context``: the parts of the segmentation that look at the whole image are computed
+   once, one image in memory at a time, and handed to every tile
+   (:func:`relume.segmentation.whole_image_context`): the highlight masks (their
+   largest-component rule must see whole components; kept as a zarr array in the work
+   folder), the exemplar lights of hole filling and its locality scale.
+2. ``tiles``: every tile reads its pixels and a halo of ``tiling.halo`` pixels around them,
+   runs segmentation, map upsampling and synthesis on them (paper sections 4-6, the same
+   functions as untiled) and writes its core -- the tile without the halo -- into the dense
+   zarr store of the work folder. Tiles are the tasks of the executor
+   (:mod:`relume.executor`: processes, Dask, a ``dask.distributed`` cluster); each writes only
+   its own chunks (chunks are tile-sized), so they never contend. A finished tile leaves a
+   small JSON file, and a killed run resumes with only the unfinished tiles recomputed.
+3. the dense store becomes the output: the zarr store itself, or EXR / 16-bit PNG images
+   written from it one image at a time.
+
+The dense directions depend only on the light directions
+(:func:`relume.upsampling.dense_lights`), so every tile makes the same ones. The random
+draws of the patch searches are keyed by the position in the whole image
+(:mod:`relume.patches`), so a pixel draws the same numbers in any tile. What still differs
+from an untiled run is what a stage sees beyond the halo (the optical flow's pyramid, the
+level sets' distances, hole filling around a highlight larger than the halo): measured by
+``benchmarks/scale.py`` (row ``tiled-vs-untiled-1mp``). The flow-trust and sharp-shadow
+trust maps and the mixer (``mixing.superres``) are measured per tile, on its own pixels.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from relume.config import Config
+from relume.executor import Executor
+from relume.field import ReflectanceField
+
+__all__ = ["Tile", "tile_count", "tile_grid", "tile_memory_bytes", "tile_workers", "tiles_at_once",
+           "upsample_tiled"]
+
+#: The dense store and the masks of the work folder.
+DENSE_STORE, MASK_STORE, TILE_RESULTS = "dense.zarr", "masks.zarr", "tiles"
+
+
+# ---------------------------------------------------------------------------------------------
+# The grid
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Tile:
+    """One spatial tile: ``core`` is what it writes, ``crop`` what it reads (the core and a
+    halo around it, clipped to the image); both as (rows, columns) slices of the image."""
+
+    index: int
+    core: tuple[slice, slice]
+    crop: tuple[slice, slice]
+
+    @property
+    def inner(self) -> tuple[slice, slice]:
+        """The core in the coordinates of the crop."""
+        (rows, cols), (crop_rows, crop_cols) = self.core, self.crop
+        return (slice(rows.start - crop_rows.start, rows.stop - crop_rows.start),
+                slice(cols.start - crop_cols.start, cols.stop - crop_cols.start))
+
+    @property
+    def origin(self) -> tuple[int, int]:
+        """The crop's first pixel in the image (row, column)."""
+        return self.crop[0].start, self.crop[1].start
+
+
+def tile_grid(height: int, width: int, tile_size: int, halo: int) -> list[Tile]:
+    """The tiles of an image, row by row: cores of ``tile_size`` pixels (smaller at the right
+    and bottom edges; one tile of the whole image when ``tile_size`` is 0), crops grown by
+    ``halo`` on every side."""
+    if tile_size <= 0:
+        tile_size = max(height, width)
+    tiles = []
+    for top in range(0, height, tile_size):
+        for left in range(0, width, tile_size):
+            core = (slice(top, min(top + tile_size, height)),
+                    slice(left, min(left + tile_size, width)))
+            crop = (slice(max(top - halo, 0), min(top + tile_size + halo, height)),
+                    slice(max(left - halo, 0), min(left + tile_size + halo, width)))
+            tiles.append(Tile(len(tiles), core, crop))
+    return tiles
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory
+# ---------------------------------------------------------------------------------------------
+
+#: float32 copies of a tile's light stack one tile holds at its peak: ``R``, ``D``, ``H``,
+#: the luminances of the shadow maps' region growing and the trust maps' leave-one-out
+#: reconstructions. Calibrated with ``benchmarks/scale.py`` (peak worker RSS).
+STACKS_PER_TILE = 6
+
+#: A worker process's own memory: Python, numpy, numba, OpenCV and the compiled kernels.
+WORKER_BASE_BYTES = 400 * 2 ** 20
+
+
+def tile_memory_bytes(lights: int, channels: int, config: Config) -> int:
+    """Estimated peak memory of one tile's task (bytes): a worker's base, ``STACKS_PER_TILE``
+    float32 stacks of the lights over the tile's crop, and per dense direction its shadow
+    map (1 bit a pixel), its highlight layer (sparse, counted as a quarter of the pixels) and
+    one image being synthesised."""
+    side = (config.tiling.tile_size or 4096) + 2 * config.tiling.halo
+    pixels = side * side
+    dense = lights * 4 ** config.levels
+    stacks = STACKS_PER_TILE * lights * pixels * channels * 4
+    maps = dense * pixels * (1 / 8 + channels * 4 / 4)
+    return int(WORKER_BASE_BYTES + stacks + maps + 4 * pixels * channels * 4)
+
+
+def tiles_at_once(lights: int, channels: int, config: Config, workers: int) -> int:
+    """How many tiles may run at once: ``workers``, or fewer when ``execution.memory_limit``
+    (MiB) is set and that many tiles would need more (at least one)."""
+    limit = config.execution.memory_limit
+    if limit <= 0:
+        return workers
+    fitting = int(limit * 2 ** 20 // tile_memory_bytes(lights, channels, config))
+    return max(1, min(workers, fitting))
+
+
+def tile_workers(lights: int, channels: int, config: Config, workers: int | None = None) -> int:
+    """The local workers of a tiled run: ``workers`` (else ``execution.workers``; 0 means
+    every core) bounded by :func:`tiles_at_once`."""
+    from relume.executor import available_cores
+
+    count = config.execution.workers if workers is None else workers
+    return tiles_at_once(lights, channels, config, int(count) or available_cores())
+
+
+# ---------------------------------------------------------------------------------------------
+# The run
+# ---------------------------------------------------------------------------------------------
+
+def upsample_tiled(field: ReflectanceField, work, config: Config, executor: Executor,
+                   summary, progress: bool = False, echo=lambda _: None,
+                   stop_after: str | None = None):
+    """Stages ``context`` and ``tiles`` of the tiled upsampling (module docstring) into the
+    work folder ``work`` (:class:`relume.workfolder.WorkFolder`); fills ``summary``
+    (:class:`relume.report.RunSummary`) and returns the :class:`DenseLights` of the dense
+    field, whose images are then in ``work.path / DENSE_STORE``.
+
+    ``stop_after="tiles-partial"`` stops after half of the tiles (tests of resuming)."""
+    from relume.upsampling import dense_lights
+
+    height, width = field.shape[:2]
+    tiles = tile_grid(height, width, config.tiling.tile_size, config.tiling.halo)
+    directions, level, parents = dense_lights(field.directions, config.levels, field.full_sphere)
+    start = time.perf_counter()
+    context = _context_stage(field, work, config, progress)
+    summary.seconds["context"] = time.perf_counter() - start
+    echo(f"context: {summary.seconds['context']:.1f} s (highlight masks and exemplars of the "
+         f"whole image; {len(tiles)} tiles of {config.tiling.tile_size} px with a "
+         f"{config.tiling.halo} px halo)")
+    _create_dense_store(work.path / DENSE_STORE, len(directions), field.shape, config)
+    results = _run_tiles(field, tiles, context, work, config, executor, progress, stop_after)
+    if results is None:
+        return None
+    lights = _combine(results, directions, level, parents)
+    for stage in ("segmentation", "maps", "synthesis"):
+        summary.seconds[stage] = sum(r["seconds"][stage] for r in results)
+        echo(f"{stage}: {summary.seconds[stage]:.1f} s (summed over {len(results)} tiles)")
+    summary.synthesised = len(directions) - field.n
+    summary.reports = len(lights.reports)
+    summary.flow_trust, summary.shadow_trust = lights.flow_trust, lights.shadow_trust
+    pixels = sum(r["pixels"] for r in results)
+    summary.extrapolated_share = sum(r["extrapolated"] for r in results) / pixels
+    summary.regularised_share = sum(r["regularised"] for r in results) / pixels
+    return lights
+
+
+@dataclass
+class DenseLights:
+    """The dense directions of a tiled run and what the tiles reported about them: what
+    :func:`relume.dense_output.field_description` reads of :class:`UpsampledMaps` (the trust
+    maps as their means over the image)."""
+
+    directions: np.ndarray
+    level: np.ndarray
+    parents: np.ndarray
+    reports: list
+    flow_trust: float | None
+    shadow_trust: float | None
+
+
+def _context_stage(field, work, config: Config, progress: bool):
+    """The whole image's :class:`relume.segmentation.SegmentationContext`, its masks in the
+    work folder's zarr array (computed once; read back on resume)."""
+    import zarr
+
+    from relume.segmentation import SegmentationContext, whole_image_context
+
+    path, facts = work.path / MASK_STORE, work.path / "context.json"
+    if work.done("context"):
+        values = json.loads(facts.read_text())
+        return SegmentationContext(zarr.open_array(str(path), mode="r"),
+                                   [np.asarray(e, np.int64) for e in values["exemplars"]],
+                                   np.asarray(values["variances"]), values["image_area"])
+    n, (height, width) = field.n, field.shape[:2]
+    side = config.tiling.tile_size
+    masks = zarr.create_array(str(path), shape=(n, height, width), dtype=bool,
+                              chunks=(1, min(side, height), min(side, width)), overwrite=True)
+    context = whole_image_context(field.images, field.directions, config, field.full_sphere,
+                                  masks_out=masks, progress=progress)
+    facts.write_text(json.dumps({"exemplars": [e.tolist() for e in context.exemplars],
+                                 "variances": context.variances.tolist(),
+                                 "image_area": context.image_area}))
+    work.finish("context")
+    return context
+
+
+def _create_dense_store(path: Path, count: int, shape, config: Config) -> None:
+    """The dense field's array, one chunk per image and tile (created once per run)."""
+    import zarr
+
+    if path.exists():
+        return
+    height, width, channels = shape
+    side = config.tiling.tile_size
+    dtype = config.output.dtype if config.output.format == "zarr" else "float32"
+    tmp = path.with_name(path.name + ".tmp")
+    root = zarr.open_group(str(tmp), mode="w")
+    root.create_array("images", shape=(count, height, width, channels), dtype=dtype,
+                      chunks=(1, min(side, height), min(side, width), channels))
+    tmp.rename(path)
+
+
+def _run_tiles(field, tiles: list[Tile], context, work, config: Config, executor: Executor,
+               progress: bool, stop_after: str | None):
+    """Every tile not finished yet as a task of ``executor``; the results of all tiles in
+    tile order (None when stopped early)."""
+    from relume.executor import counted
+    from relume.outputs import sync_tree
+    from relume.progress import progress as progress_of
+
+    folder = work.path / TILE_RESULTS
+    folder.mkdir(exist_ok=True)
+    todo = [t for t in tiles if not (folder / f"{t.index:05d}.json").is_file()]
+    if stop_after == "tiles-partial":
+        todo = todo[: len(todo) // 2]
+    inputs = dict(images=field.images, directions=field.directions, names=field.names,
+                  mask=field.mask, metadata=dict(field.metadata), context=context,
+                  config=config, dense=str(work.path / DENSE_STORE))
+    bar = progress_of(total=len(todo), desc="tiles", unit="tile", enabled=progress)
+    try:
+        for tile, result in zip(todo, counted(executor.map(_tile_task, todo, inputs, 1), bar)):
+            sync_tree(work.path / DENSE_STORE / "images")
+            _write_json(folder / f"{tile.index:05d}.json", result)
+    finally:
+        bar.close()
+    if stop_after == "tiles-partial":
+        return None
+    work.finish("tiles")
+    return [json.loads((folder / f"{t.index:05d}.json").read_text()) for t in tiles]
+
+
+def _write_json(path: Path, value) -> None:
+    from relume.imageio import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(value, sort_keys=True))
+
+
+def _tile_task(tile: Tile, inputs: dict) -> dict:
+    """Segment, upsample and synthesise one tile and write its core into the dense store (a
+    task of the executor). Returns what the run reports: seconds per stage, edge reports,
+    the trust maps' sums over the core and the shares of extrapolated pixels."""
+    import zarr
+
+    from relume.blurred_shadows import measured_blurred_shadows
+    from relume.executor import SerialExecutor
+    from relume.model import fit_superres_mixer, synthesise_direction
+    from relume.segmentation import segment_field
+    from relume.upsampling import upsample_segmentation
+
+    config, rows, cols = inputs["config"], *tile.crop
+    inner = tile.inner
+    images = np.asarray(inputs["images"][:, rows, cols], dtype=np.float32)
+    mask = None if inputs["mask"] is None else np.asarray(inputs["mask"])[rows, cols]
+    field = ReflectanceField(images, inputs["directions"], inputs["names"], mask,
+                             inputs["metadata"])
+    serial, seconds = SerialExecutor(), {}
+    start = time.perf_counter()
+    seg = segment_field(field, config, executor=serial, context=inputs["context"].crop(rows, cols))
+    seconds["segmentation"] = time.perf_counter() - start
+    start = time.perf_counter()
+    maps = upsample_segmentation(field, seg, config, executor=serial)
+    seconds["maps"] = time.perf_counter() - start
+    start = time.perf_counter()
+    dense = zarr.open_group(inputs["dense"], mode="r+")["images"]
+    for k in range(field.n):
+        dense[(k,) + tile.core] = images[k][inner]
+    synthesis = dict(maps=maps, diffuse=seg.diffuse, config=config,
+                     mixer=fit_superres_mixer(field, config),
+                     sbar=measured_blurred_shadows(
+                         maps, neighbours=config.synthesis.shadow_blur_neighbours),
+                     regularise_options={"origin": tile.origin})
+    extrapolated = regularised = 0.0
+    for k in range(field.n, len(maps.directions)):
+        image, (extrapolated_share, regularised_share) = synthesise_direction(k, synthesis)
+        dense[(k,) + tile.core] = image[inner]
+        extrapolated += extrapolated_share
+        regularised += regularised_share
+    seconds["synthesis"] = time.perf_counter() - start
+    synthesised = max(len(maps.directions) - field.n, 1)
+    pixels = (tile.core[0].stop - tile.core[0].start) * (tile.core[1].stop - tile.core[1].start)
+    return {"index": tile.index, "seconds": seconds, "pixels": pixels,
+            "extrapolated": extrapolated / synthesised * pixels,
+            "regularised": regularised / synthesised * pixels,
+            "flow_trust": _core_sum(maps.flow_trust, inner),
+            "shadow_trust": _core_sum(maps.shadow_trust, inner),
+            "reports": [{"level": r.level, "ends": [int(e) for e in r.ends],
+                         "direction": int(r.direction), "message": r.message}
+                        for r in maps.reports],
+            "directions": len(maps.directions)}
+
+
+def _core_sum(trust: np.ndarray | None, inner) -> float | None:
+    return None if trust is None else float(np.asarray(trust, np.float64)[inner].sum())
+
+
+def _combine(results: list[dict], directions, level, parents) -> DenseLights:
+    """The tiles' results as one :class:`DenseLights`."""
+    for r in results:
+        if r["directions"] != len(directions):
+            raise RuntimeError(f"tile {r['index']} made {r['directions']} directions, the "
+                               f"light mesh {len(directions)}")
+    pixels = sum(r["pixels"] for r in results)
+    return DenseLights(directions, level, parents, _merge_reports(results),
+                       _mean(results, "flow_trust", pixels), _mean(results, "shadow_trust", pixels))
+
+
+def _merge_reports(results: list[dict]) -> list:
+    """One :class:`relume.upsampling.EdgeReport` per edge, naming the tiles that reported it
+    (a shadow lost on an edge is usually lost in every tile it covers)."""
+    from relume.upsampling import EdgeReport
+
+    tiles_of, first = {}, {}
+    for r in results:
+        for e in r["reports"]:
+            key = (e["level"], tuple(e["ends"]), e["direction"])
+            tiles_of.setdefault(key, []).append(r["index"])
+            first.setdefault(key, e["message"])
+    return [EdgeReport(*key, f"{first[key]} (tiles {', '.join(map(str, tiles_of[key]))})")
+            for key in sorted(tiles_of)]
+
+
+def _mean(results: list[dict], key: str, pixels: int) -> float | None:
+    if any(r[key] is None for r in results):
+        return None
+    return sum(r[key] for r in results) / pixels
+
+
+def tile_count(height: int, width: int, config: Config) -> int:
+    """Number of tiles of an image under ``config.tiling``."""
+    side = config.tiling.tile_size or max(height, width)
+    return math.ceil(height / side) * math.ceil(width / side)

@@ -1,0 +1,193 @@
+"""Spatial tiles (issue 14): the grid, the memory bound, and a tiled run against an untiled
+one, resumed, on several executors and through the CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import run_cli, save_scene_capture
+from relume import tiling
+from relume.capture import load_zarr
+from relume.config import Config
+from relume.errors import ConfigError
+from relume.executor import ProcessExecutor, SerialExecutor
+from relume.pipeline import upsample
+from relume.synthetic import default_scene, dome_directions, render_field
+from relume.tiling import tile_grid, tile_memory_bytes, tiles_at_once
+
+FAST = {"levels": 1, "priors.enabled": False, "output.format": "zarr", "tiling.halo": 64}
+
+
+def tiled_config(tile_size: int, **overrides) -> Config:
+    return Config().with_overrides(dict(FAST, **{"tiling.tile_size": tile_size}, **overrides))
+
+
+@pytest.fixture(scope="module")
+def wide_field():
+    """A 256 x 64 capture: four 64-pixel tiles whose 64-pixel halos do not reach across it."""
+    return render_field(default_scene(width=256, height=64), dome_directions(12))
+
+
+@pytest.fixture(scope="module")
+def untiled_images(wide_field, tmp_path_factory) -> np.ndarray:
+    output = tmp_path_factory.mktemp("untiled") / "dense.zarr"
+    upsample(wide_field, output, tiled_config(0), executor=SerialExecutor())
+    return np.asarray(load_zarr(output).images)
+
+
+def psnr(reference: np.ndarray, image: np.ndarray) -> float:
+    mse = float(np.mean((reference.astype(np.float64) - image) ** 2))
+    return float("inf") if mse == 0 else 10 * np.log10(float(reference.max()) ** 2 / mse)
+
+
+# ---------------------------------------------------------------------------------------------
+# The grid, the configuration and the memory bound
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("height, width, size, halo", [(200, 130, 64, 64), (64, 64, 64, 0),
+                                                       (100, 300, 128, 64), (50, 70, 0, 64)])
+def test_cores_cover_every_pixel_once_and_crops_hold_them(height, width, size, halo) -> None:
+    covered = np.zeros((height, width), int)
+    for tile in tile_grid(height, width, size, halo):
+        covered[tile.core] += 1
+        rows, cols = tile.crop
+        assert rows.start >= 0 and cols.start >= 0 and rows.stop <= height and cols.stop <= width
+        for core, crop, side in zip(tile.core, tile.crop, (height, width)):
+            assert crop.start == max(core.start - halo, 0)
+            assert crop.stop == min(core.stop + halo, side)
+        inner_rows, inner_cols = tile.inner
+        assert inner_rows.stop - inner_rows.start == tile.core[0].stop - tile.core[0].start
+        assert tile.origin == (rows.start, cols.start)
+    assert np.all(covered == 1)
+
+
+def test_tile_sizes_off_the_grid_are_refused_with_the_fix() -> None:
+    with pytest.raises(ConfigError, match=r"tiling.tile_size = 100 must be a multiple of 64 "
+                                          r"\(e.g. 128\)"):
+        Config().with_overrides({"tiling.tile_size": 100})
+    with pytest.raises(ConfigError, match="tiling.halo"):
+        Config().with_overrides({"tiling.halo": 10})
+    tiling_config = Config().with_overrides({"tiling.tile_size": 256}).tiling
+    assert tiling_config.tiles_image(256, 257) and not tiling_config.tiles_image(256, 256)
+    assert not Config().with_overrides({"tiling.tile_size": 0}).tiling.tiles_image(9000, 9000)
+
+
+def test_tile_size_is_part_of_the_hash_and_memory_limit_is_not() -> None:
+    from relume.workfolder import config_hash
+
+    base = config_hash(Config())
+    assert config_hash(Config().with_overrides({"tiling.tile_size": 256})) != base
+    assert config_hash(Config().with_overrides({"execution.memory_limit": 4096})) == base
+
+
+def test_memory_limit_bounds_the_tiles_at_once_not_below_one() -> None:
+    config = Config().with_overrides({"levels": 1})
+    each = tile_memory_bytes(60, 3, config)
+    assert tiles_at_once(60, 3, config, 8) == 8                       # no limit
+    for fitting in (1, 2, 3):
+        limited = config.with_overrides({"execution.memory_limit": fitting * each // 2 ** 20 + 1})
+        assert tiles_at_once(60, 3, limited, 8) == fitting
+    tiny = config.with_overrides({"execution.memory_limit": 1})
+    assert tiles_at_once(60, 3, tiny, 8) == 1
+    # the estimate grows with the tile and the lights, never with the image
+    assert tile_memory_bytes(60, 3, config.with_overrides({"tiling.tile_size": 1024})) > each
+    assert tile_memory_bytes(120, 3, config) > each
+
+
+# ---------------------------------------------------------------------------------------------
+# Tiled against untiled
+# ---------------------------------------------------------------------------------------------
+
+def test_one_tile_of_the_whole_image_is_the_paper_path(tmp_path: Path) -> None:
+    """Tiles whose halo reaches across the image see what the untiled run sees: same bytes."""
+    field = render_field(default_scene(width=128, height=64), dome_directions(12))
+    upsample(field, tmp_path / "whole.zarr", tiled_config(0), executor=SerialExecutor())
+    upsample(field, tmp_path / "tiled.zarr", tiled_config(64), executor=SerialExecutor())
+    whole, tiled = load_zarr(tmp_path / "whole.zarr"), load_zarr(tmp_path / "tiled.zarr")
+    np.testing.assert_array_equal(np.asarray(whole.images), np.asarray(tiled.images))
+    np.testing.assert_array_equal(whole.directions, tiled.directions)
+    assert whole.names == tiled.names
+
+
+def test_tiles_beyond_the_halo_stay_close_to_untiled(wide_field, untiled_images,
+                                                     tmp_path: Path) -> None:
+    output = tmp_path / "tiled.zarr"
+    lines = []
+    upsample(wide_field, output, tiled_config(64), executor=ProcessExecutor(2), echo=lines.append)
+    tiled = load_zarr(output)
+    assert tiled.n == len(untiled_images) > wide_field.n
+    assert psnr(untiled_images, np.asarray(tiled.images)) >= 50
+    np.testing.assert_array_equal(np.asarray(tiled.images[:wide_field.n]), wide_field.images)
+    assert any(line.startswith("context:") and "4 tiles of 64 px" in line for line in lines)
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())   # work folder removed
+    reports = tiled.metadata["field"]["edge_reports"]
+    edges = [(r["level"], tuple(r["ends"])) for r in reports]
+    assert len(edges) == len(set(edges))             # one report per edge, naming its tiles
+
+
+def test_a_killed_run_resumes_with_only_the_unfinished_tiles(wide_field, untiled_images,
+                                                             tmp_path: Path, monkeypatch) -> None:
+    output, config = tmp_path / "tiled.zarr", tiled_config(64)
+    upsample(wide_field, output, config, executor=SerialExecutor(), stop_after="tiles-partial")
+    assert not output.exists()
+    finished = sorted(p.name for p in (tmp_path / f".{output.name}.relume-work" / "tiles")
+                      .iterdir())
+    assert finished == ["00000.json", "00001.json"]
+
+    computed = []
+    tile_task = tiling._tile_task
+
+    def counting_task(tile, inputs):
+        computed.append(tile.index)
+        return tile_task(tile, inputs)
+
+    monkeypatch.setattr(tiling, "_tile_task", counting_task)
+    summary = upsample(wide_field, output, config, executor=SerialExecutor(), resume=True)
+    assert computed == [2, 3]
+    assert summary.synthesised == len(untiled_images) - wide_field.n
+    fresh = tmp_path / "fresh.zarr"
+    upsample(wide_field, fresh, config, executor=SerialExecutor())
+    np.testing.assert_array_equal(np.asarray(load_zarr(output).images),
+                                  np.asarray(load_zarr(fresh).images))
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line
+# ---------------------------------------------------------------------------------------------
+
+def test_cli_tiles_a_capture_into_exr_through_a_store_it_removes(tmp_path: Path) -> None:
+    capture = save_scene_capture(tmp_path / "capture", 160, 64, 12)
+    before = sorted(p.name for p in capture.iterdir())
+    result = run_cli("upsample", str(capture), "-o", str(tmp_path / "dense"), "--levels", "1",
+                     "--no-priors", "--tile-size", "64", "--memory-limit", "1M",
+                     "--workers", "2")
+    assert result.exit_code == 0, result.output
+    assert "tiles: 3 of 64 px with a 64 px halo; about" in result.output
+    assert "1 at once" in result.output
+    dense = tmp_path / "dense"
+    exrs = sorted(dense.glob("*.exr"))
+    lp_lines = (dense / "dirs.lp").read_text().split("\n")
+    assert int(lp_lines[0]) == len(exrs) > 12
+    assert sorted(p.name for p in capture.iterdir()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["capture", "dense"]
+
+
+@pytest.mark.parametrize("text, mib", [("8G", 8192), ("1500M", 1500), ("2GiB", 2048),
+                                       ("512mb", 512), ("1.5G", 1536), ("1T", 2 ** 20)])
+def test_memory_sizes_parse_in_binary_units(text, mib) -> None:
+    from relume.cli import parse_memory_size
+
+    assert parse_memory_size(text) == mib
+
+
+@pytest.mark.parametrize("text", ["8", "lots", "-1G", "0M", "8X"])
+def test_bad_memory_size_is_refused_with_an_example(tmp_path: Path, text) -> None:
+    capture = save_scene_capture(tmp_path / "capture", 16, 16, 6)
+    result = run_cli("upsample", str(capture), "-o", str(tmp_path / "dense"),
+                     "--memory-limit", text)
+    assert result.exit_code != 0
+    assert "--memory-limit 8G" in result.output
+    assert not (tmp_path / "dense").exists()
