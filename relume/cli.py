@@ -397,9 +397,21 @@ def relight_model(source, method: str | None, config_file, load_kw: dict):
     config = Config.from_file(config_file) if config_file else Config()
     if method not in relighting.METHODS:
         relighting.fit(None, method)  # the OptionError naming the known methods
-    field = _load(source, command="relight", **load_kw)
+    field = _load_for_relight(source, method, load_kw)
     return fit_method(field, method, config), method, \
         config if method in CONFIGURED_METHODS else None
+
+
+def _load_for_relight(source, method: str, load_kw: dict):
+    """The capture of ``relume relight``: a zarr store (a dense field of ``relume upsample``)
+    relit by a method that reads only the images a light needs
+    (:data:`relume.relight.STREAMING_METHODS`) stays on disk, any other capture is loaded."""
+    from relume.capture import load_zarr
+    from relume.relight import STREAMING_METHODS
+
+    if method in STREAMING_METHODS and (Path(source) / "zarr.json").is_file():
+        return load_zarr(Path(source), lazy=True, full_sphere=load_kw["full_sphere"])
+    return _load(source, command="relight", **load_kw)
 
 
 def fit_method(field, method: str, config):
@@ -889,7 +901,8 @@ def fit_command(capture, output, levels, no_priors, config_file, overwrite, work
               help="The dense capture to write (a folder, or a .zarr store with --format zarr).")
 @method_options
 @click.option("--format", "fmt", type=click.Choice(["exr", "png16", "zarr"]), default=None,
-              help="Output format (overrides the configuration's output.format; default exr).")
+              help="Output format (overrides the configuration's output.format; default auto: "
+                   "zarr for images larger than one tile, else exr).")
 @click.option("--dtype", type=click.Choice(["float32", "float16"]), default=None,
               help="Floats of the exr and zarr output (overrides output.dtype; float16 halves "
                    "the size, the error it costs is printed).")
@@ -939,6 +952,12 @@ def run_upsample(field, output, config, resume, overwrite, model, execution) -> 
     from relume.pipeline import upsample as run
     from relume.tiling import tile_workers
 
+    if config.output.format == "auto":
+        config = config.for_image(*field.shape[:2])
+        if config.output.format == "zarr":
+            click.echo(f"output: a zarr store, the images being larger than one "
+                       f"{config.tiling.tile_size}-px tile (output.format auto; --format exr "
+                       "for EXR images)", err=True)
     check_free_space(output, *disk_estimate(field, config))
     workers, backend, start_method, scheduler = execution
     if model is None and config.tiling.tiles_image(*field.shape[:2]):
@@ -1003,7 +1022,8 @@ def loaded_for_upsample(capture, output, config, load_kw: dict):
     if shape is None or not config.tiling.tiles_image(*shape[1:3]):
         yield _load(capture, command="upsample", **load_kw)
         return
-    check_free_space(output, *disk_estimate_of(shape, config))   # before hours of decoding
+    check_free_space(output, *disk_estimate_of(shape, config.for_image(*shape[1:3])))
+    # (before the decoding, which takes minutes at 24 MP)
     store = work_folder(output).with_name(work_folder(output).name + "-capture.zarr")
     remove_path(store)
     try:

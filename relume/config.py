@@ -623,8 +623,12 @@ class OutputConfig(Section):
 
     Attributes
     ----------
-    format : ``"exr"`` (linear float EXR images, the default: no loss), ``"png16"`` (sRGB
-        16-bit PNG) or ``"zarr"`` (one linear float store).
+    format : ``"exr"`` (linear float EXR images: no loss), ``"png16"`` (sRGB 16-bit PNG),
+        ``"zarr"`` (one linear float store) or ``"auto"`` (the default): ``zarr`` for a
+        capture larger than one spatial tile (:meth:`TilingConfig.tiles_image`: above 512
+        pixels a side by default, where a dense field is thousands of large images and the
+        tiles write a zarr store anyway; issue 14), ``exr`` otherwise
+        (:meth:`Config.for_image`).
     dtype : the floats of ``exr`` and ``zarr``: ``"float32"`` (default) or ``"float16"`` (half
         the size; a relative error up to 2^-11 = 4.9e-4 where values are at least 2^-14, an
         absolute one of 3e-8 below; values above 65504 cannot be held and are refused). Issue
@@ -633,7 +637,7 @@ class OutputConfig(Section):
 
     key: ClassVar[str] = "output"
 
-    format: str = setting("exr", choices=("exr", "png16", "zarr"))
+    format: str = setting("auto", choices=("auto", "exr", "png16", "zarr"))
     dtype: str = setting("float32", choices=("float32", "float16"))
 
     def __post_init__(self) -> None:
@@ -981,6 +985,15 @@ class Config(Section):
             return cls.from_dict(values)
         except ConfigError as error:
             raise ConfigError(f"{path}: {error}") from None
+
+    def for_image(self, height: int, width: int) -> "Config":
+        """This configuration with ``output.format`` ``"auto"`` made concrete for a capture
+        of ``height`` x ``width`` pixels: ``zarr`` when it is larger than one tile, else
+        ``exr`` (:class:`OutputConfig`)."""
+        if self.output.format != "auto":
+            return self
+        chosen = "zarr" if self.tiling.tiles_image(height, width) else "exr"
+        return self.with_overrides({"output.format": chosen})
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> "Config":
         """A copy with some settings replaced, by dotted key, checked like a file:

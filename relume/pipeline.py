@@ -64,7 +64,8 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
     output : folder (RTI capture) or zarr store to create.
     config : parameters of the method (the paper's defaults), among them ``levels`` (the
         subdivision rounds), ``priors.enabled`` (regularise with image-based priors, section
-        6.2) and ``output.format`` (``exr`` linear float, ``png16`` sRGB 16-bit, or ``zarr``);
+        6.2) and ``output.format`` (``exr`` linear float, ``png16`` sRGB 16-bit, ``zarr``,
+        or ``auto``: zarr above one spatial tile, else exr, :meth:`Config.for_image`);
         the CLI's ``--levels``, ``--no-priors`` and ``--format`` override them
         (:meth:`relume.config.Config.with_overrides`).
     resume : continue an interrupted run of the same inputs and configuration.
@@ -79,7 +80,7 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
     model : a fitted :class:`relume.model.SuperresModel` of ``field`` under ``config``
         (:func:`upsample_model`): its segmentation and maps stand for the first two stages.
     """
-    config = config or Config()
+    config = (config or Config()).for_image(*field.shape[:2])
     if executor is None and model is None and config.tiling.tiles_image(*field.shape[:2]):
         workers = tile_workers(field.n, field.shape[2], config, workers)
     with open_executor(executor, config.execution, workers) as executor:

@@ -52,6 +52,7 @@ __all__ = [
     "METHODS",
     "MODELS",
     "NearestModel",
+    "STREAMING_METHODS",
     "PTMModel",
     "RBFModel",
     "RelightingModel",
@@ -93,7 +94,8 @@ class RelightingModel:
     zero_below_horizon : bool
         Whether basis rows of directions with z <= 0 are zero (dome captures).
     coefficients : ndarray, shape (k, H, W, C), float32
-        The model's coefficient images.
+        The model's coefficient images (for :data:`STREAMING_METHODS` of a capture left on
+        disk, its lazy zarr array, read one image at a time).
 
     Notes
     -----
@@ -123,7 +125,7 @@ class RelightingModel:
     @property
     def k(self) -> int:
         """Number of coefficient images."""
-        return len(self.coefficients)
+        return self.coefficients.shape[0]
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -213,6 +215,8 @@ class RelightingModel:
         """
         w = np.asarray(coefficient_weights, dtype=np.float64)
         coeffs = self.coefficients
+        if not isinstance(coeffs, np.ndarray):
+            return self._apply_streamed(w)
         if w.ndim == 1 or w.shape[1] == 1:
             return np.tensordot(w.reshape(-1).astype(np.float32), coeffs, axes=(0, 0))
         channels = _broadcast_channels(self.shape[2], w.shape[1])
@@ -220,6 +224,21 @@ class RelightingModel:
         for c in range(channels):
             wc = w[:, min(c, w.shape[1] - 1)].astype(np.float32)
             out[..., c] = np.tensordot(wc, coeffs[..., min(c, self.shape[2] - 1)], axes=(0, 0))
+        return out
+
+    def _apply_streamed(self, w: np.ndarray) -> np.ndarray:
+        """:meth:`apply` for coefficient images left on disk (a lazy zarr array, issue 14):
+        only the images with a non-zero weight are read, one at a time."""
+        w = w.reshape(len(w), -1)
+        field_channels = self.shape[2]
+        channels = field_channels if w.shape[1] == 1 else \
+            _broadcast_channels(field_channels, w.shape[1])
+        out = np.zeros(self.shape[:2] + (channels,), dtype=np.float32)
+        for k in np.flatnonzero(np.any(w != 0, axis=1)):
+            image = np.asarray(self.coefficients[k], dtype=np.float32)
+            for c in range(channels):
+                out[..., c] += (np.float32(w[k, min(c, w.shape[1] - 1)])
+                                * image[..., min(c, field_channels - 1)])
         return out
 
     def render(self, direction: np.ndarray) -> np.ndarray:
@@ -235,7 +254,10 @@ class RelightingModel:
         """
         d = np.asarray(direction, dtype=np.float64)
         b = self.basis(d).astype(np.float32)
-        images = np.tensordot(b, self.coefficients, axes=(1, 0))
+        if isinstance(self.coefficients, np.ndarray):
+            images = np.tensordot(b, self.coefficients, axes=(1, 0))
+        else:
+            images = np.stack([self._apply_streamed(row) for row in b])
         if self.space == "srgb":
             images = np.maximum(srgb_decode_extended(images), 0.0).astype(np.float32)
         return images[0] if d.ndim == 1 else images
@@ -291,6 +313,21 @@ def _broadcast_channels(field_channels: int, light_channels: int) -> int:
 # Interpolating models: the coefficient images are the input images
 # --------------------------------------------------------------------------------------------
 
+#: Methods whose coefficient images are the capture's own, so that a capture left on disk (a
+#: lazy zarr array, :func:`relume.capture.load_zarr`) is read an image at a time as a render
+#: needs it, never held whole.
+STREAMING_METHODS = ("nearest", "linear")
+
+
+def coefficient_images(images) -> np.ndarray:
+    """The capture's images as the coefficient images of an interpolating model: float32 in
+    memory, or -- a lazy array-like such as a zarr array -- left where they are, read one at a
+    time by :meth:`RelightingModel.apply` (:data:`STREAMING_METHODS`)."""
+    if isinstance(images, np.ndarray) or not hasattr(images, "shape"):
+        return np.asarray(images, dtype=np.float32)
+    return images
+
+
 class NearestModel(RelightingModel):
     """Nearest light: weight 1 on the input direction closest to the query.
 
@@ -303,7 +340,7 @@ class NearestModel(RelightingModel):
 
     def __init__(self, field: ReflectanceField) -> None:
         super().__init__(field)
-        self.coefficients = np.asarray(field.images, dtype=np.float32)
+        self.coefficients = coefficient_images(field.images)
         self._tree = cKDTree(self.directions)
 
     def _basis(self, q: np.ndarray) -> scipy.sparse.csr_matrix:
@@ -330,7 +367,7 @@ class LinearModel(RelightingModel):
 
     def __init__(self, field: ReflectanceField, below_horizon: str = "zero") -> None:
         super().__init__(field)
-        self.coefficients = np.asarray(field.images, dtype=np.float32)
+        self.coefficients = coefficient_images(field.images)
         self.triangulation = sphere.triangulate(self.directions, full_sphere=self.full_sphere)
         self.below_horizon = below_horizon
         self.zero_below_horizon = below_horizon == "zero" and not self.full_sphere

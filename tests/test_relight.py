@@ -277,3 +277,63 @@ def test_rbf_parameters(dome):
     wide = relight.fit(field, "rbf", sigma_factor=2.0)
     assert wide.sigma == pytest.approx(2 * default.sigma)
     assert relight.fit(field, "rbf", sigma=0.3).sigma == 0.3
+
+
+# --------------------------------------------------------------------------------------------
+# A capture left on disk (issue 14): interpolating models read only the images a light needs
+# --------------------------------------------------------------------------------------------
+
+def _stored_field(tmp_path):
+    from relume.capture import load_zarr
+    from relume.synthetic import default_scene, dome_directions, render_field
+
+    field = render_field(default_scene(width=40, height=30), dome_directions(14))
+    relume.save(field, tmp_path / "field.zarr", format="zarr")
+    return field, load_zarr(tmp_path / "field.zarr", lazy=True)
+
+
+@pytest.mark.parametrize("method", relight.STREAMING_METHODS)
+def test_streaming_models_render_a_lazy_store_as_in_memory(tmp_path, method) -> None:
+    field, stored = _stored_field(tmp_path)
+    in_memory, streamed = relight.fit(field, method), relight.fit(stored, method)
+    assert not isinstance(streamed.coefficients, np.ndarray)
+    assert streamed.k == in_memory.k and streamed.shape == in_memory.shape
+    direction = np.array([0.3, 0.2, 0.93])
+    envmap = np.random.default_rng(0).uniform(0, 1, (16, 32, 3)).astype(np.float32)
+    for render in (lambda m: relight.render_point(m, direction),
+                   lambda m: m.render(np.array([direction, [0.0, 0.0, 1.0]])),
+                   lambda m: relight.render_disc(m, direction, 12.0),
+                   lambda m: relight.render_envmap(m, envmap)):
+        np.testing.assert_allclose(render(streamed), render(in_memory), rtol=1e-5, atol=1e-6)
+
+
+def test_a_point_light_reads_only_its_three_corner_images(tmp_path) -> None:
+    _, stored = _stored_field(tmp_path)
+    model = relight.fit(stored, "linear")
+    reads = []
+
+    class Counting:
+        shape = stored.images.shape
+
+        def __getitem__(self, index):
+            reads.append(index)
+            return stored.images[index]
+
+    model.coefficients = Counting()
+    relight.render_point(model, [0.3, 0.2, 0.93])
+    assert 1 <= len(reads) <= 3
+
+
+def test_cli_relights_a_dense_store_without_loading_it(tmp_path, monkeypatch) -> None:
+    from conftest import run_cli
+
+    from relume.imageio import read_image
+
+    field, _ = _stored_field(tmp_path)
+    expected = relight.render_point(relight.fit(field, "linear"), [0.3, 0.2, 0.93])
+    monkeypatch.setattr("relume.memory.available_bytes", lambda: 1000)   # no room for the field
+    result = run_cli("relight", str(tmp_path / "field.zarr"), "--light", "0.3,0.2,0.93",
+                     "-o", str(tmp_path / "relit.exr"))
+    assert result.exit_code == 0, result.output
+    image, _ = read_image(tmp_path / "relit.exr")
+    np.testing.assert_allclose(image, expected, rtol=1e-3, atol=1e-5)

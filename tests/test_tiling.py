@@ -163,7 +163,7 @@ def test_cli_tiles_a_capture_into_exr_through_a_store_it_removes(tmp_path: Path)
     before = sorted(p.name for p in capture.iterdir())
     result = run_cli("upsample", str(capture), "-o", str(tmp_path / "dense"), "--levels", "1",
                      "--no-priors", "--tile-size", "64", "--memory-limit", "1M",
-                     "--workers", "2")
+                     "--workers", "2", "--format", "exr")
     assert result.exit_code == 0, result.output
     assert "tiles: 3 of 64 px with a 64 px halo; about" in result.output
     assert "1 at once" in result.output
@@ -173,6 +173,29 @@ def test_cli_tiles_a_capture_into_exr_through_a_store_it_removes(tmp_path: Path)
     assert int(lp_lines[0]) == len(exrs) > 12
     assert sorted(p.name for p in capture.iterdir()) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["capture", "dense"]
+
+
+def test_cli_writes_zarr_by_default_above_one_tile(tmp_path: Path) -> None:
+    from relume.capture import load_zarr
+
+    capture = save_scene_capture(tmp_path / "capture", 96, 64, 10)
+    result = run_cli("upsample", str(capture), "-o", str(tmp_path / "dense"), "--levels", "1",
+                     "--no-priors", "--tile-size", "64", "--workers", "1")
+    assert result.exit_code == 0, result.output
+    assert "output: a zarr store" in result.output and "--format exr" in result.output
+    dense = load_zarr(tmp_path / "dense")
+    assert dense.n > 10 and dense.shape == (64, 96, 3)
+
+
+def test_auto_format_is_exr_for_one_tile_and_zarr_above() -> None:
+    config = Config().with_overrides({"tiling.tile_size": 256})
+    assert config.output.format == "auto"
+    assert config.for_image(256, 256).output.format == "exr"
+    assert config.for_image(257, 100).output.format == "zarr"
+    assert config.with_overrides({"output.format": "png16"}).for_image(900, 900) \
+        .output.format == "png16"
+    untiled = config.with_overrides({"tiling.tile_size": 0})
+    assert untiled.for_image(9000, 9000).output.format == "exr"
 
 
 @pytest.mark.parametrize("text, mib", [("8G", 8192), ("1500M", 1500), ("2GiB", 2048),
