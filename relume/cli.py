@@ -397,21 +397,22 @@ def relight_model(source, method: str | None, config_file, load_kw: dict):
     config = Config.from_file(config_file) if config_file else Config()
     if method not in relighting.METHODS:
         relighting.fit(None, method)  # the OptionError naming the known methods
-    field = _load_for_relight(source, method, load_kw)
+    field = _load_for_relight(source, [method], load_kw)
     return fit_method(field, method, config), method, \
         config if method in CONFIGURED_METHODS else None
 
 
-def _load_for_relight(source, method: str, load_kw: dict):
-    """The capture of ``relume relight``: a zarr store (a dense field of ``relume upsample``)
-    relit by a method that reads only the images a light needs
-    (:data:`relume.relight.STREAMING_METHODS`) stays on disk, any other capture is loaded."""
+def _load_for_relight(source, methods: list[str], load_kw: dict):
+    """The capture of ``relume relight`` and ``relume sweep``: a zarr store (a dense field of
+    ``relume upsample``) relit only by methods that read the images a light needs
+    (:data:`relume.relight.STREAMING_METHODS`) stays on disk; any other capture is loaded
+    (with the memory estimate of ``upsample`` when superres is among ``methods``)."""
     from relume.capture import load_zarr
     from relume.relight import STREAMING_METHODS
 
-    if method in STREAMING_METHODS and (Path(source) / "zarr.json").is_file():
+    if all(m in STREAMING_METHODS for m in methods) and (Path(source) / "zarr.json").is_file():
         return load_zarr(Path(source), lazy=True, full_sphere=load_kw["full_sphere"])
-    return _load(source, command="relight", **load_kw)
+    return _load(source, command="upsample" if "superres" in methods else "relight", **load_kw)
 
 
 def fit_method(field, method: str, config):
@@ -503,8 +504,7 @@ def sweep_models(source, methods: list[str], config_file, load_kw: dict) -> dict
         model = load_model(source)
         field, models = model.measured_field(), {"superres": model}
     else:
-        command = "upsample" if "superres" in methods else "relight"
-        field, models = _load(source, command=command, **load_kw), {}
+        field, models = _load_for_relight(source, methods, load_kw), {}
     config = Config.from_file(config_file) if config_file else Config()
     for name in methods:
         if name not in models:

@@ -658,9 +658,10 @@ class TilingConfig(Section):
     Attributes
     ----------
     tile_size : side of a tile in pixels, a multiple of 64; 0 processes the whole image at
-        once (the paper). Default 512: a tile of a 60-light capture then needs about 1.5 GB,
-        and a capture of up to 512 x 512 pixels (every SynthRTI case, the gilded icon) is one
-        tile, computed exactly as untiled.
+        once (the paper). Default 512: a tile of a 60-light capture then needs about 1.5 GiB
+        (measured at ``--levels 1 --no-priors``, ``benchmarks/scale.py``), and a capture of
+        up to 512 x 512 pixels (every SynthRTI case, the gilded icon) is one tile, computed
+        exactly as untiled.
     halo : pixels read around a tile on every side, a multiple of 64 (default 64). It
         must cover the reach of every stage at the tile's border: hole filling's source margin
         (4 windows of 7 px) around a highlight, the priors' window plus search radius (17 px),

@@ -97,10 +97,12 @@ def tile_grid(height: int, width: int, tile_size: int, halo: int) -> list[Tile]:
 # Memory
 # ---------------------------------------------------------------------------------------------
 
-#: float32 copies of a tile's light stack one tile holds at its peak: ``R``, ``D``, ``H``,
-#: the luminances of the shadow maps' region growing and the trust maps' leave-one-out
-#: reconstructions. Calibrated with ``benchmarks/scale.py`` (peak worker RSS).
-STACKS_PER_TILE = 6
+#: float32 copies of a tile's light stack one tile holds at its peak (``R``, ``D``, ``H``
+#: and the trust maps' leave-one-out reconstructions, not all at once). Calibrated with
+#: ``benchmarks/scale.py`` row ``analytic-1mp-w2`` (60 lights, 512-px tiles, levels 1, no
+#: priors): largest worker 1.51 GiB, about 3 stacks besides the maps and the base; 3.5 leaves
+#: a margin for the peaks the 0.2-s polling misses.
+STACKS_PER_TILE = 3.5
 
 #: A worker process's own memory: Python, numpy, numba, OpenCV and the compiled kernels.
 WORKER_BASE_BYTES = 400 * 2 ** 20

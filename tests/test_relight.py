@@ -337,3 +337,14 @@ def test_cli_relights_a_dense_store_without_loading_it(tmp_path, monkeypatch) ->
     assert result.exit_code == 0, result.output
     image, _ = read_image(tmp_path / "relit.exr")
     np.testing.assert_allclose(image, expected, rtol=1e-3, atol=1e-5)
+
+
+def test_cli_sweeps_a_dense_store_without_loading_it(tmp_path, monkeypatch) -> None:
+    from conftest import run_cli
+
+    _stored_field(tmp_path)
+    monkeypatch.setattr("relume.memory.available_bytes", lambda: 1000)
+    result = run_cli("sweep", str(tmp_path / "field.zarr"), "--method", "linear", "--compare",
+                     "nearest", "--frames", "4", "-o", str(tmp_path / "sweep.mp4"))
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "sweep.mp4").stat().st_size > 0
