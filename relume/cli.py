@@ -886,7 +886,7 @@ def fit_command(capture, output, levels, no_priors, config_file, overwrite, work
     check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
                   overwrite=overwrite)
     config = method_config(config_file, levels, no_priors)
-    field = _load(capture, **load_kw)
+    field = _load(capture, command="upsample", **load_kw)   # the same working set
     with executor_for(config, workers, backend, start_method, scheduler) as executor:
         model = fit_superres(field, config, executor, progress=True)
     model.save(output, overwrite=overwrite)
