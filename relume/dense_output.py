@@ -77,6 +77,7 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config,
     from relume.progress import progress as progress_of
     from relume.imageio import write_image
 
+    config = config.for_image(*field.shape[:2])   # output.format "auto" made concrete
     suffix = FORMATS[config.output.format]
     encoding = _encoding(config)
     names = output_names(field, len(maps.directions) - field.n, suffix)
@@ -192,6 +193,7 @@ def disk_estimate_of(shape: tuple[int, int, int, int], config: Config) -> tuple[
     A tiled run (:mod:`relume.tiling`) keeps no maps but its zarr stores instead. ``shape``
     is the capture's (n, H, W, C)."""
     n, h, w, c = shape
+    config = config.for_image(h, w)
     dense = n * 4 ** config.levels
     fmt = config.output.format
     value = 2 if fmt == "png16" or config.output.dtype == "float16" else 4
@@ -218,6 +220,7 @@ def finalise(field: ReflectanceField, maps, work: WorkFolder, output: Path, conf
     ``config.output.format`` is ``zarr``) and remove the work folder."""
     from relume.capture import replace_directory, write_lp
 
+    config = config.for_image(*field.shape[:2])
     folder = work.path / "capture"
     names = output_names(field, len(maps.directions) - field.n, FORMATS[config.output.format])
     description = field_description(field, maps, config, names)
@@ -246,6 +249,7 @@ def finalise_store(field: ReflectanceField, lights, work: WorkFolder, store: Pat
     from relume.imageio import write_image
     from relume.outputs import replace_output, sync_tree
 
+    config = config.for_image(*field.shape[:2])
     count = len(lights.directions) - field.n
     if config.output.format != "zarr":
         folder, suffix = work.path / "capture", FORMATS[config.output.format]

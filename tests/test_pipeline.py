@@ -51,7 +51,9 @@ def test_output_is_a_capture_with_its_description(capture, full_run) -> None:
     assert "seconds" not in json.dumps(description)  # timings only in the log
     assert 0.0 <= description["highlight_flow_trust"] <= 1.0
     assert 0.0 <= description["sharp_shadow_trust"] <= 1.0
-    assert Config.from_dict(description["config"]) == ONE_LEVEL  # the configuration, once
+    # the configuration, once, with output.format "auto" as it was resolved: exr for one tile
+    assert Config.from_dict(description["config"]) == ONE_LEVEL.for_image(*capture.shape[:2])
+    assert description["config"]["output"]["format"] == "exr"
     assert "levels" not in description and "priors" not in description
     assert "execution" not in description["config"]
     np.testing.assert_array_equal(dense.images[:capture.n], capture.images)  # measured kept exactly
