@@ -1,6 +1,7 @@
 """The Dask executor (relume.executor.DaskExecutor): the same results in item order as the serial
-executor on dask's local schedulers, the same bytes of ``relume upsample`` on a
-``distributed.LocalCluster`` of 2 worker processes, and a clear error without ``distributed``."""
+executor on dask's local schedulers, the same bytes of ``relume upsample`` (untiled and tiled)
+on a ``distributed.LocalCluster`` of 2 worker processes, and a clear error without
+``distributed``."""
 
 from __future__ import annotations
 
@@ -105,6 +106,21 @@ def test_upsample_on_a_local_cluster_gives_the_same_bytes(cluster, capture_folde
     assert local == serial
     assert clustered == serial
     assert chunks_computed(cluster) > before   # the chunks did run on the cluster
+
+
+@needs_distributed
+def test_tiled_upsample_on_a_local_cluster_gives_the_same_bytes(cluster, tmp_path) -> None:
+    """Tiles as the cluster's tasks (issue 14): three 64-px tiles, the same files as serial."""
+    capture = tmp_path / "wide"
+    relume.save(render_field(default_scene(width=160, height=64), dome_directions(10)), capture)
+    tiles = ("--tile-size", "64", "--format", "exr")
+    before = chunks_computed(cluster)
+    serial = upsampled(capture, tmp_path / "serial", "--executor", "serial", *tiles)
+    clustered = upsampled(capture, tmp_path / "cluster", "--scheduler", cluster.scheduler_address,
+                          *tiles)
+    assert len(serial) > 2 * 10 and "field.json" in serial
+    assert clustered == serial
+    assert chunks_computed(cluster) >= before + 3     # the three tiles ran on the cluster
 
 
 @needs_distributed
