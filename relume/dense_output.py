@@ -73,9 +73,9 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config,
 
     Each image is written in ``temp_dir`` (default the work folder of ``folder``), synced, then
     renamed into ``folder``, so ``folder`` only ever holds complete images."""
-    from relume.blurred_shadows import measured_blurred_shadows
-    from relume.progress import progress as progress_of
     from relume.imageio import write_image
+    from relume.model import synthesis_inputs
+    from relume.progress import progress as progress_of
 
     config = config.for_image(*field.shape[:2])   # output.format "auto" made concrete
     suffix = FORMATS[config.output.format]
@@ -93,10 +93,8 @@ def synthesise_all(field, seg, maps, folder: Path, config: Config,
     if not todo:
         remove_if_empty(temp_dir)
         return 0.0, 0.0
-    inputs = dict(folder=folder, names=names, maps=maps, diffuse=seg.diffuse, config=config,
-                  encoding=encoding, temp_dir=temp_dir, mixer=mixer, half=half,
-                  sbar=measured_blurred_shadows(
-                      maps, neighbours=config.synthesis.shadow_blur_neighbours))
+    inputs = dict(synthesis_inputs(maps, seg.diffuse, config, mixer), folder=folder,
+                  names=names, encoding=encoding, temp_dir=temp_dir, half=half)
     bar = progress_of(total=len(todo), desc="synthesis", unit="img", enabled=progress)
     shares = []
     try:
@@ -140,8 +138,7 @@ def field_description(field, maps, config: Config, names: list[str]) -> dict:
                   "files": file_hashes(field)},
         "highlight_flow_trust": mean_or_none(maps.flow_trust, 6),
         "sharp_shadow_trust": mean_or_none(maps.shadow_trust, 6),
-        "edge_reports": [{"level": r.level, "ends": [int(e) for e in r.ends],
-                          "direction": int(r.direction), "message": r.message} for r in maps.reports],
+        "edge_reports": [r.as_json() for r in maps.reports],
         "lights": lights,
     }
 

@@ -329,8 +329,8 @@ class SuperresModel(RelightingModel):
 
     def synthesis_inputs(self) -> dict:
         """The read-only inputs of :func:`synthesise_direction`."""
-        return dict(maps=self.maps, diffuse=self.diffuse, config=self.config,
-                    sbar=self.sbar_measured, mixer=self.mixer)
+        return synthesis_inputs(self.maps, self.diffuse, self.config, self.mixer,
+                                self.sbar_measured)
 
     def cached(self) -> list[int]:
         """Dense directions whose images the cache holds, least recently used first."""
@@ -479,9 +479,7 @@ class SuperresModel(RelightingModel):
             "mixing": None if self.mixer is None else {
                 "predictors": list(self.mixer.weights),
                 "field_of_view_deg": _guided_field_of_view(self.mixer)},
-            "edge_reports": [{"level": r.level, "ends": [int(e) for e in r.ends],
-                              "direction": int(r.direction), "message": r.message}
-                             for r in maps.reports],
+            "edge_reports": [r.as_json() for r in maps.reports],
         }
 
     def __repr__(self) -> str:
@@ -541,6 +539,16 @@ def fit_key(field: ReflectanceField, config: Config) -> tuple[str, str]:
     """Two fits with the same key give the same model up to :meth:`SuperresModel.with_config`
     (the bench fits once for superres and superres-nopriors)."""
     return field_hash(field), _fit_settings(config)
+
+
+def synthesis_inputs(maps, diffuse: np.ndarray, config: Config, mixer=None,
+                     sbar: np.ndarray | None = None) -> dict:
+    """The read-only inputs of :func:`synthesise_direction` for upsampled ``maps``, the
+    measured ``diffuse`` images and the :class:`relume.mixing.Mixer` (None: the paper's images
+    alone); ``sbar``, the measured directions' blurred shadow maps, is computed when not
+    given."""
+    return dict(maps=maps, diffuse=diffuse, config=config, mixer=mixer,
+                sbar=_measured_sbar(maps, config) if sbar is None else sbar)
 
 
 def _measured_sbar(maps, config: Config) -> np.ndarray:
@@ -770,8 +778,7 @@ def _read_store(path: Path, manifest: dict):
     indices, values = arrays["highlight_indices"], arrays["highlight_values"]
     layers = SparseLayers(shape, [indices[a:b] for a, b in zip(offsets[:-1], offsets[1:])],
                           [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])])
-    reports = [EdgeReport(int(r["level"]), tuple(r["ends"]), int(r["direction"]),
-                          str(r["message"])) for r in manifest.get("edge_reports", [])]
+    reports = [EdgeReport.from_json(r) for r in manifest.get("edge_reports", [])]
     maps = UpsampledMaps(arrays["directions"], arrays["level"], arrays["parents"], packed,
                          layers, shape, arrays["triangle"], arrays["weights"], reports,
                          arrays.get("flow_trust"), arrays.get("shadow_trust"))

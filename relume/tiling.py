@@ -279,9 +279,8 @@ def _tile_task(tile: Tile, inputs: dict) -> dict:
     the trust maps' sums over the core and the shares of extrapolated pixels."""
     import zarr
 
-    from relume.blurred_shadows import measured_blurred_shadows
     from relume.executor import SerialExecutor
-    from relume.model import fit_superres_mixer, synthesise_direction
+    from relume.model import fit_superres_mixer, synthesis_inputs, synthesise_direction
     from relume.segmentation import segment_field
     from relume.upsampling import upsample_segmentation
 
@@ -302,10 +301,8 @@ def _tile_task(tile: Tile, inputs: dict) -> dict:
     dense = zarr.open_group(inputs["dense"], mode="r+")["images"]
     for k in range(field.n):
         dense[(k,) + tile.core] = images[k][inner]
-    synthesis = dict(maps=maps, diffuse=seg.diffuse, config=config,
-                     mixer=fit_superres_mixer(field, config),
-                     sbar=measured_blurred_shadows(
-                         maps, neighbours=config.synthesis.shadow_blur_neighbours),
+    mixer = fit_superres_mixer(field, config)
+    synthesis = dict(synthesis_inputs(maps, seg.diffuse, config, mixer),
                      regularise_options={"origin": tile.origin})
     extrapolated = regularised = 0.0
     for k in range(field.n, len(maps.directions)):
@@ -321,9 +318,7 @@ def _tile_task(tile: Tile, inputs: dict) -> dict:
             "regularised": regularised / synthesised * pixels,
             "flow_trust": _core_sum(maps.flow_trust, inner),
             "shadow_trust": _core_sum(maps.shadow_trust, inner),
-            "reports": [{"level": r.level, "ends": [int(e) for e in r.ends],
-                         "direction": int(r.direction), "message": r.message}
-                        for r in maps.reports],
+            "reports": [r.as_json() for r in maps.reports],
             "directions": len(maps.directions)}
 
 

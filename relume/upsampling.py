@@ -84,6 +84,17 @@ class EdgeReport:
     direction: int
     message: str
 
+    def as_json(self) -> dict:
+        """The report as plain JSON values (``field.json``, model manifests, tile results)."""
+        return {"level": int(self.level), "ends": [int(e) for e in self.ends],
+                "direction": int(self.direction), "message": self.message}
+
+    @classmethod
+    def from_json(cls, value: dict) -> "EdgeReport":
+        """The report :meth:`as_json` wrote."""
+        return cls(int(value["level"]), tuple(int(e) for e in value["ends"]),
+                   int(value["direction"]), value["message"])
+
 
 @dataclass
 class UpsampledMaps:
@@ -388,8 +399,7 @@ def save_upsampled(maps: UpsampledMaps, path) -> None:
     from relume.imageio import atomic_path
 
     offsets = np.cumsum([0] + [len(i) for i in maps.highlight.indices])
-    reports = [{"level": r.level, "ends": list(r.ends), "direction": r.direction,
-                "message": r.message} for r in maps.reports]
+    reports = [r.as_json() for r in maps.reports]
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
             np.savez(handle, directions=maps.directions, level=maps.level, parents=maps.parents,
@@ -426,8 +436,7 @@ def load_upsampled(path) -> UpsampledMaps:
         indices, values = data["highlight_indices"], data["highlight_values"]
         layers = SparseLayers(shape, [indices[a:b] for a, b in zip(offsets[:-1], offsets[1:])],
                               [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])])
-        reports = [EdgeReport(r["level"], tuple(r["ends"]), r["direction"], r["message"])
-                   for r in json.loads(str(data["reports"]))]
+        reports = [EdgeReport.from_json(r) for r in json.loads(str(data["reports"]))]
         return UpsampledMaps(data["directions"], data["level"], data["parents"], data["lit_packed"],
                              layers, shape, data["triangle"], data["weights"], reports,
                              _read_optional_map(data, "flow_trust"),
