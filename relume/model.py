@@ -69,7 +69,9 @@ __all__ = ["Layers", "MODEL_FORMAT", "MODEL_FORMAT_VERSION", "SuperresModel", "f
 
 MODEL_FORMAT = "relume-superres-model"
 #: Version of the model folder's layout; a reader refuses a newer one.
-MODEL_FORMAT_VERSION = 2   # 2: the mixing group (issue 13)
+MODEL_FORMAT_VERSION = 3   # 2: the mixing group (issue 13); 3: spatial tiles (issue 14)
+#: The version an untiled model folder is written with (its layout did not change in 3).
+UNTILED_FORMAT_VERSION = 2
 MANIFEST = "model.json"
 STORE = "data.zarr"
 TILE = 256
@@ -167,6 +169,10 @@ class SuperresModel(RelightingModel):
         self.config = config or DEFAULTS
         self.executor = executor
         self.maps = None
+        #: The image position (row, column) of the model's first pixel when it models one
+        #: spatial tile's crop (:mod:`relume.tiled_model`): the priors' random draws are keyed
+        #: by it. None for a whole image.
+        self.origin: tuple[int, int] | None = None
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self.shares: dict[int, tuple[float, float]] = {}
 
@@ -222,6 +228,7 @@ class SuperresModel(RelightingModel):
                              "configuration's (only its priors, mixing, output and execution "
                              "sections may differ); fit a new model")
         other = SuperresModel(config, self.executor)
+        other.origin = self.origin
         same_mixer = _mixer_settings(config) == _mixer_settings(self.config)
         mixer = self.mixer if same_mixer else fit_superres_mixer(self.measured_field(), config,
                                                                  guided)
@@ -329,8 +336,11 @@ class SuperresModel(RelightingModel):
 
     def synthesis_inputs(self) -> dict:
         """The read-only inputs of :func:`synthesise_direction`."""
-        return synthesis_inputs(self.maps, self.diffuse, self.config, self.mixer,
-                                self.sbar_measured)
+        inputs = synthesis_inputs(self.maps, self.diffuse, self.config, self.mixer,
+                                  self.sbar_measured)
+        if self.origin is not None:
+            inputs["regularise_options"] = {"origin": tuple(self.origin)}
+        return inputs
 
     def cached(self) -> list[int]:
         """Dense directions whose images the cache holds, least recently used first."""
@@ -459,7 +469,8 @@ class SuperresModel(RelightingModel):
         self._fitted()
         path = check_output(path, overwrite)
         with atomic_directory(path) as tmp:
-            _write_store(self, tmp / STORE)
+            root = _create_root(tmp / STORE, UNTILED_FORMAT_VERSION)
+            write_state(self, root, images=True)
             (tmp / MANIFEST).write_text(json.dumps(self.manifest(), indent=1, sort_keys=True)
                                         + "\n")
         return path
@@ -470,17 +481,23 @@ class SuperresModel(RelightingModel):
 
         maps = self.maps
         return {
-            "format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION,
+            "format": MODEL_FORMAT, "format_version": UNTILED_FORMAT_VERSION,
             "relume_version": __version__, "method_version": METHOD_VERSION,
             "config": self.config.method_dict(), "input": self.inputs,
             "names": self.names, "full_sphere": self.full_sphere,
             "shape": list(self.shape), "tile": TILE,
             "counts": {"measured": self.n_measured, "dense": self.k},
-            "mixing": None if self.mixer is None else {
-                "predictors": list(self.mixer.weights),
-                "field_of_view_deg": _guided_field_of_view(self.mixer)},
-            "edge_reports": [r.as_json() for r in maps.reports],
+            **self.state_facts(),
         }
+
+    def state_facts(self) -> dict:
+        """What the manifest says of the fitted state besides its arrays: the mixer's
+        predictors and the edge reports (a tile of a tiled model keeps them in its group's
+        attributes)."""
+        return {"mixing": None if self.mixer is None else {
+                    "predictors": list(self.mixer.weights),
+                    "field_of_view_deg": _guided_field_of_view(self.mixer)},
+                "edge_reports": [r.as_json() for r in self.maps.reports]}
 
     def __repr__(self) -> str:
         if self.maps is None:
@@ -565,18 +582,33 @@ def _image_chunks(shape) -> tuple:
     return (1, min(TILE, shape[1]), min(TILE, shape[2]), shape[3])
 
 
-def _write_store(model: SuperresModel, path: Path) -> None:
+def _create_root(path: Path, version: int):
+    """The model's zarr store, empty but for its format attributes."""
     import zarr
 
+    root = zarr.open_group(str(path), mode="w")
+    root.attrs.update({"format": MODEL_FORMAT, "format_version": version})
+    return root
+
+
+def create_image_array(group, name: str, shape) -> "zarr.Array":
+    """An (n, H, W, C) float32 array of a model store, one chunk per image and
+    :data:`TILE`-pixel tile."""
+    return group.create_array(name, shape=tuple(shape), dtype="float32",
+                              chunks=_image_chunks(shape))
+
+
+def write_state(model: SuperresModel, root, images: bool = True) -> None:
+    """Write the fitted state of ``model`` into the zarr group ``root`` (the arrays of the
+    module docstring; ``images=False`` leaves out the measured images, which a tiled model
+    keeps once for the whole image)."""
     maps = model.maps
     h, w, c = model.shape
-    root = zarr.open_group(str(path), mode="w")
-    root.attrs.update({"format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION})
-    for name, images in (("images", model.images), ("diffuse", model.diffuse)):
-        array = root.create_array(name, shape=images.shape, dtype="float32",
-                                  chunks=_image_chunks(images.shape))
-        for i in range(len(images)):
-            array[i] = images[i]
+    stacks = (("images", model.images),) if images else ()
+    for name, stack in stacks + (("diffuse", model.diffuse),):
+        array = create_image_array(root, name, stack.shape)
+        for i in range(len(stack)):
+            array[i] = stack[i]
     width = (w + 7) // 8
     lit = root.create_array("lit", shape=(model.k, h, width), dtype="uint8",
                             chunks=(1, min(TILE, h), min(TILE // 8, width)))
@@ -629,7 +661,8 @@ def _guided_field_of_view(mixer) -> float | None:
 
 
 def _read_mixer(path: Path, manifest: dict, measured: ReflectanceField, config: Config):
-    """The :class:`relume.mixing.Mixer` of a model folder (None when it has none)."""
+    """The :class:`relume.mixing.Mixer` of a model store ``path`` (a zarr group's folder;
+    None when the manifest, or a tile's facts, name none)."""
     facts = manifest.get("mixing")
     if facts is None:
         return None
@@ -688,7 +721,11 @@ def load_model(path: str | Path, executor: Executor | None = None,
     config = _manifest_config(manifest, path)
     if cache_images is not None:
         config = config.with_overrides({"execution.cache_images": int(cache_images)})
-    maps, images, diffuse = _read_store(path / STORE, manifest)
+    if manifest.get("tiling") is not None:
+        from relume.tiled_model import TiledSuperresModel
+
+        return TiledSuperresModel(path, manifest, config, executor)
+    maps, images, diffuse = read_state(path / STORE, manifest)
     metadata = {"source": manifest["input"].get("source", ""),
                 "full_sphere": bool(manifest["full_sphere"])}
     measured = ReflectanceField(images, maps.directions[:len(images)], manifest["names"],
@@ -757,7 +794,10 @@ def _manifest_config(manifest: dict, path: Path) -> Config:
         raise ModelError(f"{path / MANIFEST}: config: {error}") from None
 
 
-def _read_store(path: Path, manifest: dict):
+def read_state(path: Path, manifest: dict, images=None):
+    """``(maps, images, diffuse)`` of the fitted state in the zarr group at ``path``
+    (:func:`write_state`); ``manifest`` (or a tile's facts) gives its ``shape`` and edge
+    reports; ``images``, when given, stands for a group written without them."""
     import zarr
 
     from relume.upsampling import EdgeReport, SparseLayers, UpsampledMaps
@@ -768,6 +808,8 @@ def _read_store(path: Path, manifest: dict):
     except Exception as error:  # zarr raises many kinds for a missing or broken store
         raise ModelError(f"{path}: cannot read the model's arrays ({type(error).__name__}: "
                          f"{error}); refit the model with 'relume fit'") from None
+    if images is not None:
+        arrays["images"] = images
     shape = tuple(int(v) for v in manifest["shape"])
     h, w, _ = shape
     lit = arrays["lit"]

@@ -81,7 +81,7 @@ def upsample(field: ReflectanceField, output: str | Path, config: Config | None 
         (:func:`upsample_model`): its segmentation and maps stand for the first two stages.
     """
     config = (config or Config()).for_image(*field.shape[:2])
-    if executor is None and model is None and config.tiling.tiles_image(*field.shape[:2]):
+    if executor is None and _tiled(field, config, model):
         workers = tile_workers(field.n, field.shape[2], config, workers)
     with open_executor(executor, config.execution, workers) as executor:
         return _upsample(field, output, config, resume, overwrite, executor, progress, echo,
@@ -114,9 +114,9 @@ def _upsample(field, output, config: Config, resume, overwrite, executor: Execut
     work = WorkFolder.for_output(output)
     work.open(field_hash(field), config_hash(config), resume)
     summary = RunSummary(measured=field.n)
-    if model is None and config.tiling.tiles_image(*field.shape[:2]):
+    if _tiled(field, config, model):
         return _upsample_tiled(field, output, config, executor, progress, echo, stop_after,
-                               work, summary, overwrite)
+                               work, summary, overwrite, model)
 
     seg = model if model is not None else _stage(   # the model holds the segmentation's D
         work, "segmentation", summary, echo,
@@ -151,14 +151,25 @@ def _upsample(field, output, config: Config, resume, overwrite, executor: Execut
     return summary
 
 
+def _tiled(field, config: Config, model) -> bool:
+    """Whether the run goes tile by tile: a capture larger than one tile, or a model fitted
+    so (:class:`relume.tiled_model.TiledSuperresModel`)."""
+    from relume.tiled_model import TiledSuperresModel
+
+    if model is not None:
+        return isinstance(model, TiledSuperresModel)
+    return config.tiling.tiles_image(*field.shape[:2])
+
+
 def _upsample_tiled(field, output, config, executor, progress, echo, stop_after, work,
-                    summary, overwrite) -> RunSummary:
+                    summary, overwrite, model=None) -> RunSummary:
     """Stages 1-3 per spatial tile (:mod:`relume.tiling`), for a capture larger than one
-    tile."""
+    tile (or only the synthesis, per tile, of a tiled ``model``)."""
     from relume.dense_output import finalise_store
     from relume.tiling import DENSE_STORE, upsample_tiled
 
-    lights = upsample_tiled(field, work, config, executor, summary, progress, echo, stop_after)
+    lights = upsample_tiled(field, work, config, executor, summary, progress, echo, stop_after,
+                            model=model)
     if lights is None:
         return summary
     finalise_store(field, lights, work, work.path / DENSE_STORE, output, config, overwrite)

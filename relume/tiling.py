@@ -146,11 +146,13 @@ def tile_workers(lights: int, channels: int, config: Config, workers: int | None
 
 def upsample_tiled(field: ReflectanceField, work, config: Config, executor: Executor,
                    summary, progress: bool = False, echo=lambda _: None,
-                   stop_after: str | None = None):
+                   stop_after: str | None = None, model=None):
     """Stages ``context`` and ``tiles`` of the tiled upsampling (module docstring) into the
     work folder ``work`` (:class:`relume.workfolder.WorkFolder`); fills ``summary``
     (:class:`relume.report.RunSummary`) and returns the :class:`DenseLights` of the dense
-    field, whose images are then in ``work.path / DENSE_STORE``.
+    field, whose images are then in ``work.path / DENSE_STORE``. With ``model``, a
+    :class:`relume.tiled_model.TiledSuperresModel` of ``field`` under ``config``, the tiles
+    are read from it and only synthesised.
 
     ``stop_after="tiles-partial"`` stops after half of the tiles (tests of resuming)."""
     from relume.upsampling import dense_lights
@@ -158,19 +160,23 @@ def upsample_tiled(field: ReflectanceField, work, config: Config, executor: Exec
     height, width = field.shape[:2]
     tiles = tile_grid(height, width, config.tiling.tile_size, config.tiling.halo)
     directions, level, parents = dense_lights(field.directions, config.levels, field.full_sphere)
-    start = time.perf_counter()
-    context = _context_stage(field, work, config, progress)
-    summary.seconds["context"] = time.perf_counter() - start
-    echo(f"context: {summary.seconds['context']:.1f} s (highlight masks and exemplars of the "
-         f"whole image; {len(tiles)} tiles of {config.tiling.tile_size} px with a "
-         f"{config.tiling.halo} px halo)")
+    context = None
+    if model is None:
+        start = time.perf_counter()
+        context = context_stage(field, work, config, progress)
+        summary.seconds["context"] = time.perf_counter() - start
+        echo(f"context: {summary.seconds['context']:.1f} s (highlight masks and exemplars of "
+             f"the whole image; {len(tiles)} tiles of {config.tiling.tile_size} px with a "
+             f"{config.tiling.halo} px halo)")
     _create_dense_store(work.path / DENSE_STORE, len(directions), field.shape, config)
-    results = _run_tiles(field, tiles, context, work, config, executor, progress, stop_after)
+    results = run_tiles(field, tiles, context, work, config, executor, progress, stop_after,
+                        dense=work.path / DENSE_STORE,
+                        fitted=None if model is None else model.path)
     if results is None:
         return None
-    lights = _combine(results, directions, level, parents)
-    for stage in ("segmentation", "maps", "synthesis"):
-        summary.seconds[stage] = sum(r["seconds"][stage] for r in results)
+    lights = combine_results(results, directions, level, parents)
+    for stage in ("segmentation", "maps", "mixing", "synthesis"):
+        summary.seconds[stage] = sum(r["seconds"].get(stage, 0.0) for r in results)
         echo(f"{stage}: {summary.seconds[stage]:.1f} s (summed over {len(results)} tiles)")
     summary.synthesised = len(directions) - field.n
     summary.reports = len(lights.reports)
@@ -195,7 +201,7 @@ class DenseLights:
     shadow_trust: float | None
 
 
-def _context_stage(field, work, config: Config, progress: bool):
+def context_stage(field, work, config: Config, progress: bool):
     """The whole image's :class:`relume.segmentation.SegmentationContext`, its masks in the
     work folder's zarr array (computed once; read back on resume)."""
     import zarr
@@ -237,10 +243,12 @@ def _create_dense_store(path: Path, count: int, shape, config: Config) -> None:
     tmp.rename(path)
 
 
-def _run_tiles(field, tiles: list[Tile], context, work, config: Config, executor: Executor,
-               progress: bool, stop_after: str | None):
-    """Every tile not finished yet as a task of ``executor``; the results of all tiles in
-    tile order (None when stopped early)."""
+def run_tiles(field, tiles: list[Tile], context, work, config: Config, executor: Executor,
+               progress: bool, stop_after: str | None, dense: Path | None = None,
+               model_store: Path | None = None, fitted: Path | None = None):
+    """Every tile not finished yet as a task of ``executor`` (:func:`_tile_task`, which is
+    told where to write by ``dense``, ``model_store`` and where to read a fitted tile by
+    ``fitted``); the results of all tiles in tile order (None when stopped early)."""
     from relume.executor import counted
     from relume.outputs import sync_tree
     from relume.progress import progress as progress_of
@@ -252,11 +260,15 @@ def _run_tiles(field, tiles: list[Tile], context, work, config: Config, executor
         todo = todo[: len(todo) // 2]
     inputs = dict(images=field.images, directions=field.directions, names=field.names,
                   mask=field.mask, metadata=dict(field.metadata), context=context,
-                  config=config, dense=str(work.path / DENSE_STORE))
+                  config=config, dense=None if dense is None else str(dense),
+                  model_store=None if model_store is None else str(model_store),
+                  fitted=None if fitted is None else str(fitted))
     bar = progress_of(total=len(todo), desc="tiles", unit="tile", enabled=progress)
     try:
         for tile, result in zip(todo, counted(executor.map(_tile_task, todo, inputs, 1), bar)):
-            sync_tree(work.path / DENSE_STORE / "images")
+            for store in (dense, model_store):
+                if store is not None:
+                    sync_tree(store)
             _write_json(folder / f"{tile.index:05d}.json", result)
     finally:
         bar.close()
@@ -274,18 +286,48 @@ def _write_json(path: Path, value) -> None:
 
 
 def _tile_task(tile: Tile, inputs: dict) -> dict:
-    """Segment, upsample and synthesise one tile and write its core into the dense store (a
-    task of the executor). Returns what the run reports: seconds per stage, edge reports,
-    the trust maps' sums over the core and the shares of extrapolated pixels."""
-    import zarr
+    """One tile (a task of the executor): fitted (:func:`fit_tile`) or read from the tiled
+    model ``inputs["fitted"]``; its state written into the model store
+    ``inputs["model_store"]`` and its dense images' cores into the dense store
+    ``inputs["dense"]``, where those are given. Returns what the run reports: seconds per
+    stage, edge reports, the trust maps' sums over the core and the shares of extrapolated
+    pixels."""
+    from relume.tiled_model import read_tile_model, write_tile_state
 
+    if inputs["fitted"] is not None:
+        start = time.perf_counter()
+        model = read_tile_model(Path(inputs["fitted"]), tile, inputs["config"])
+        seconds = {"segmentation": 0.0, "maps": 0.0, "mixing": time.perf_counter() - start}
+    else:
+        model, seconds = fit_tile(tile, inputs)
+    if inputs["model_store"] is not None:
+        write_tile_state(model, Path(inputs["model_store"]), tile)
+    extrapolated = regularised = 0.0
+    if inputs["dense"] is not None:
+        start = time.perf_counter()
+        extrapolated, regularised = synthesise_tile(model, tile, inputs["dense"])
+        seconds["synthesis"] = time.perf_counter() - start
+    maps, inner = model.maps, tile.inner
+    pixels = (tile.core[0].stop - tile.core[0].start) * (tile.core[1].stop - tile.core[1].start)
+    return {"index": tile.index, "seconds": seconds, "pixels": pixels,
+            "extrapolated": extrapolated * pixels, "regularised": regularised * pixels,
+            "flow_trust": _core_sum(maps.flow_trust, inner),
+            "shadow_trust": _core_sum(maps.shadow_trust, inner),
+            "reports": [r.as_json() for r in maps.reports],
+            "directions": len(maps.directions)}
+
+
+def fit_tile(tile: Tile, inputs: dict):
+    """Segment one tile's crop (paper section 4, with the whole image's context), upsample
+    its maps (section 5) and fit its mixer (issue 13). Returns the crop's
+    :class:`relume.model.SuperresModel` (its ``origin`` the crop's) and the seconds of each
+    stage. ``inputs`` are those of :func:`run_tiles`."""
     from relume.executor import SerialExecutor
-    from relume.model import fit_superres_mixer, synthesis_inputs, synthesise_direction
+    from relume.model import SuperresModel, fit_superres_mixer
     from relume.segmentation import segment_field
     from relume.upsampling import upsample_segmentation
 
-    config, rows, cols = inputs["config"], *tile.crop
-    inner = tile.inner
+    config, (rows, cols) = inputs["config"], tile.crop
     images = np.asarray(inputs["images"][:, rows, cols], dtype=np.float32)
     mask = None if inputs["mask"] is None else np.asarray(inputs["mask"])[rows, cols]
     field = ReflectanceField(images, inputs["directions"], inputs["names"], mask,
@@ -298,35 +340,42 @@ def _tile_task(tile: Tile, inputs: dict) -> dict:
     maps = upsample_segmentation(field, seg, config, executor=serial)
     seconds["maps"] = time.perf_counter() - start
     start = time.perf_counter()
-    dense = zarr.open_group(inputs["dense"], mode="r+")["images"]
-    for k in range(field.n):
-        dense[(k,) + tile.core] = images[k][inner]
     mixer = fit_superres_mixer(field, config)
-    synthesis = dict(synthesis_inputs(maps, seg.diffuse, config, mixer),
-                     regularise_options={"origin": tile.origin})
+    model = SuperresModel(config, serial).set_fitted(field, seg.diffuse, maps,
+                                                     {"tile": tile.index}, mixer=mixer)
+    model.origin = tile.origin
+    seconds["mixing"] = time.perf_counter() - start
+    return model, seconds
+
+
+def synthesise_tile(model, tile: Tile, dense: str | Path) -> tuple[float, float]:
+    """Write the cores of every dense image of one tile's ``model`` into the dense store
+    (the measured images copied, the others synthesised, paper section 6). Returns the mean
+    shares of extrapolated and regularised pixels over the synthesised images."""
+    import zarr
+
+    from relume.model import synthesise_direction
+
+    images = zarr.open_group(str(dense), mode="r+")["images"]
+    inner = tile.inner
+    for k in range(model.n_measured):
+        images[(k,) + tile.core] = model.images[k][inner]
+    synthesis = model.synthesis_inputs()
     extrapolated = regularised = 0.0
-    for k in range(field.n, len(maps.directions)):
+    for k in range(model.n_measured, model.k):
         image, (extrapolated_share, regularised_share) = synthesise_direction(k, synthesis)
-        dense[(k,) + tile.core] = image[inner]
+        images[(k,) + tile.core] = image[inner]
         extrapolated += extrapolated_share
         regularised += regularised_share
-    seconds["synthesis"] = time.perf_counter() - start
-    synthesised = max(len(maps.directions) - field.n, 1)
-    pixels = (tile.core[0].stop - tile.core[0].start) * (tile.core[1].stop - tile.core[1].start)
-    return {"index": tile.index, "seconds": seconds, "pixels": pixels,
-            "extrapolated": extrapolated / synthesised * pixels,
-            "regularised": regularised / synthesised * pixels,
-            "flow_trust": _core_sum(maps.flow_trust, inner),
-            "shadow_trust": _core_sum(maps.shadow_trust, inner),
-            "reports": [r.as_json() for r in maps.reports],
-            "directions": len(maps.directions)}
+    synthesised = max(model.k - model.n_measured, 1)
+    return extrapolated / synthesised, regularised / synthesised
 
 
 def _core_sum(trust: np.ndarray | None, inner) -> float | None:
     return None if trust is None else float(np.asarray(trust, np.float64)[inner].sum())
 
 
-def _combine(results: list[dict], directions, level, parents) -> DenseLights:
+def combine_results(results: list[dict], directions, level, parents) -> DenseLights:
     """The tiles' results as one :class:`DenseLights`."""
     for r in results:
         if r["directions"] != len(directions):

@@ -14,7 +14,7 @@ from relume import relight
 from relume.cli import main
 from relume.config import DEFAULTS
 from relume.errors import CaptureError, ModelError
-from relume.model import MODEL_FORMAT_VERSION, SuperresModel, load_model
+from relume.model import MODEL_FORMAT_VERSION, UNTILED_FORMAT_VERSION, SuperresModel, load_model
 from relume.pipeline import upsample
 from relume.synthetic import default_scene, dome_directions, render_field
 
@@ -92,7 +92,7 @@ def test_the_cache_is_bounded_and_a_hit_is_the_same_array(capture, model, querie
 def test_save_and_load_render_the_same_bytes(model, queries, tmp_path: Path) -> None:
     path = model.save(tmp_path / "icon.model")
     manifest = json.loads((path / "model.json").read_text())
-    assert manifest["format_version"] == MODEL_FORMAT_VERSION and manifest["input"]["hash"]
+    assert manifest["format_version"] == UNTILED_FORMAT_VERSION and manifest["input"]["hash"]
     assert "execution" not in manifest["config"]
     loaded = load_model(path)
     assert loaded.render(queries).tobytes() == model.render(queries).tobytes()
