@@ -867,29 +867,62 @@ def estimate_unit_normals(field, config):
     return result.normals
 
 
+def tiling_options(command):
+    """``--tile-size`` and ``--memory-limit`` (``relume fit`` and ``relume upsample``)."""
+    command = click.option(
+        "--memory-limit", default=None, metavar="SIZE",
+        help="Memory the tiles may use together, e.g. 8G or 1500M (overrides "
+             "execution.memory_limit): bounds how many tiles run at once, never the "
+             "result.")(command)
+    return click.option(
+        "--tile-size", type=int, default=None,
+        help="Side in pixels of the spatial tiles a larger capture is processed in, a "
+             "multiple of 64 (overrides tiling.tile_size, default 512; 0 = whole images, "
+             "the paper). Part of the result.")(command)
+
+
 @main.command("fit")
 @click.argument("capture", type=click.Path())
 @load_options
 @click.option("-o", "--output", required=True, type=click.Path(),
               help="The model folder to write (model.json and data.zarr).")
 @method_options
+@tiling_options
+@click.option("--resume", is_flag=True,
+              help="Continue an interrupted tiled fit of the same inputs (its finished tiles "
+                   "are kept).")
 @click.option("--overwrite", is_flag=True,
               help="Replace OUTPUT if it exists (an empty folder needs no --overwrite).")
 @execution_options
-@handle_errors
-def fit_command(capture, output, levels, no_priors, config_file, overwrite, workers, backend,
-                start_method, scheduler, **load_kw):
+@handle_errors(interrupted="interrupted: a tiled fit continues from its finished tiles when "
+                           "rerun with --resume")
+def fit_command(capture, output, levels, no_priors, tile_size, memory_limit, resume,
+                config_file, overwrite, workers, backend, start_method, scheduler, **load_kw):
     """Fit the superresolution model to CAPTURE (paper sections 4-5) and write it to a folder
-    that 'relume relight MODEL' renders at any light."""
+    that 'relume relight MODEL' renders at any light. A capture larger than one tile is fitted
+    tile by tile, never held in memory whole."""
     from relume.model import fit_superres
+    from relume.tiled_model import disk_estimate_of, fit_tiled
+    from relume.tiling import tile_workers
 
     check_outputs(folders=[output], inputs={"capture": capture, "--config": config_file},
                   overwrite=overwrite)
     config = method_config(config_file, levels, no_priors)
-    field = _load(capture, command="upsample", **load_kw)   # the same working set
-    with executor_for(config, workers, backend, start_method, scheduler) as executor:
-        model = fit_superres(field, config, executor, progress=True)
-    model.save(output, overwrite=overwrite)
+    config = config.with_overrides(_tiling_overrides(None, tile_size, memory_limit))
+    with loaded_for_upsample(capture, output, config, load_kw) as field:
+        if not config.tiling.tiles_image(*field.shape[:2]):
+            with executor_for(config, workers, backend, start_method, scheduler) as executor:
+                model = fit_superres(field, config, executor, progress=True)
+            model.save(output, overwrite=overwrite)
+        else:
+            check_free_space(output, *disk_estimate_of((field.n,) + field.shape, config))
+            if scheduler is None:
+                workers = tile_workers(field.n, field.shape[2], config, workers)
+            echo_tile_estimate(field, config, workers)
+            with executor_for(config, workers, backend, start_method, scheduler) as executor:
+                model = fit_tiled(field, output, config, executor=executor, resume=resume,
+                                  overwrite=overwrite, progress=True,
+                                  echo=lambda line: click.echo(line, err=True))
     click.echo(f"wrote {output} ({model.n_measured} measured + "
                f"{model.k - model.n_measured} dense directions)")
 
@@ -906,14 +939,7 @@ def fit_command(capture, output, levels, no_priors, config_file, overwrite, work
 @click.option("--dtype", type=click.Choice(["float32", "float16"]), default=None,
               help="Floats of the exr and zarr output (overrides output.dtype; float16 halves "
                    "the size, the error it costs is printed).")
-@click.option("--tile-size", type=int, default=None,
-              help="Side in pixels of the spatial tiles a larger capture is processed in, a "
-                   "multiple of 64 (overrides tiling.tile_size, default 512; 0 = whole images, "
-                   "the paper). Part of the result.")
-@click.option("--memory-limit", default=None, metavar="SIZE",
-              help="Memory the tiles may use together, e.g. 8G or 1500M (overrides "
-                   "execution.memory_limit): bounds how many tiles run at once, never the "
-                   "result.")
+@tiling_options
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of the same inputs.")
 @click.option("--overwrite", is_flag=True,
               help="Replace OUTPUT if it exists (an empty folder needs no --overwrite).")

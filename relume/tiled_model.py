@@ -55,12 +55,14 @@ def _tile_group(store: Path, index: int) -> Path:
 
 def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
               executor: Executor | None = None, resume: bool = False, overwrite: bool = False,
-              progress: bool = False, echo=lambda _: None) -> "TiledSuperresModel":
+              progress: bool = False, echo=lambda _: None,
+              stop_after: str | None = None) -> "TiledSuperresModel | None":
     """Fit the superres model of ``field`` tile by tile (paper sections 4-5, module
     docstring) and write its folder to ``output``, atomically; a killed fit resumes
     (``resume``) with only its unfinished tiles. ``field.images`` may be a lazy array (a
     zarr store: :func:`relume.capture.load_into_store`); it is read one tile's crop at a time.
-    Returns the model, read back from ``output``."""
+    Returns the model, read back from ``output`` (None when ``stop_after="tiles-partial"``
+    stopped it after half of the tiles, as tests of resuming do)."""
     from relume.model import MANIFEST, STORE, UNTILED_FORMAT_VERSION, _create_root
     from relume.outputs import check_output, replace_output, remove_path
     from relume.report import RunSummary
@@ -86,8 +88,10 @@ def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
             root.create_group(TILES_GROUP)
             _copy_measured(field, root)
             work.finish("measured")
-        results = run_tiles(field, tiles, context, work, config, executor, progress, None,
-                            model_store=store)
+        results = run_tiles(field, tiles, context, work, config, executor, progress,
+                            stop_after, model_store=store)
+    if results is None:
+        return None
     directions = np.asarray(_first_tile_directions(store))
     lights = combine_results(results, directions, None, None)
     for stage in ("segmentation", "maps", "mixing"):
@@ -353,3 +357,25 @@ def _tile_core(tile: Tile, inputs: dict) -> np.ndarray:
     result = getattr(model, inputs["method"])(inputs["argument"])
     spatial = (slice(None),) * (result.ndim - 3)
     return np.ascontiguousarray(result[spatial + tile.inner])
+
+
+def disk_estimate_of(shape: tuple[int, int, int, int], config: Config) -> tuple[int, str]:
+    """An upper estimate of the disk space a tiled fit (:func:`fit_tiled`) of a capture of
+    ``shape`` (n, H, W, C) needs, and what it counts: the measured images, every tile's state
+    over its crop (``D``, at most ``n * 4**levels`` shadow maps of a bit a pixel and
+    highlight layers counted as a quarter of their pixels, trust maps and the mixer's
+    arrays), the work folder's highlight masks and the decoded capture."""
+    n, h, w, c = shape
+    dense = n * 4 ** config.levels
+    crops = sum((t.crop[0].stop - t.crop[0].start) * (t.crop[1].stop - t.crop[1].start)
+                for t in tile_grid(h, w, config.tiling.tile_size, config.tiling.halo))
+    states = crops * (n * c * 4 + dense * (1 / 8 + c * 4 / 4) + MIXER_BYTES_PER_PIXEL)
+    work = n * h * w * (1 + c * 4)
+    return int(n * h * w * c * 4 + states + work), (
+        f"the model of {n} images of {w}x{h} with {dense} dense directions at most, the "
+        "highlight masks and the decoded capture")
+
+
+#: Bytes a pixel of the mixer's arrays (weights, errors, the reflectance model's normals,
+#: coefficients and labels; an upper figure).
+MIXER_BYTES_PER_PIXEL = 256

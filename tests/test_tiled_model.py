@@ -1,0 +1,169 @@
+"""The superres model of a capture larger than one tile (issue 14): fitted tile by tile,
+rendered tile by tile, equal to the tiled dense field; through the API and the CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import run_cli, save_scene_capture
+from relume import relight, tiling
+from relume.capture import load_zarr
+from relume.config import Config
+from relume.errors import ModelError
+from relume.executor import ProcessExecutor, SerialExecutor
+from relume.model import MODEL_FORMAT_VERSION, load_model
+from relume.pipeline import upsample, upsample_model
+from relume.synthetic import default_scene, dome_directions, render_field
+from relume.tiled_model import TiledSuperresModel, fit_tiled
+
+FAST = {"levels": 1, "priors.enabled": False, "output.format": "zarr", "tiling.halo": 64,
+        "tiling.tile_size": 64}
+QUERY = np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93])
+
+
+@pytest.fixture(scope="module")
+def config() -> Config:
+    return Config().with_overrides(FAST)
+
+
+@pytest.fixture(scope="module")
+def wide_field():
+    """256 x 64 pixels: four 64-pixel tiles."""
+    return render_field(default_scene(width=256, height=64), dome_directions(12))
+
+
+@pytest.fixture(scope="module")
+def dense(wide_field, config, tmp_path_factory):
+    """The tiled ``upsample`` of the capture (the reference the model must reproduce)."""
+    output = tmp_path_factory.mktemp("dense") / "dense.zarr"
+    upsample(wide_field, output, config, executor=SerialExecutor())
+    return load_zarr(output)
+
+
+@pytest.fixture(scope="module")
+def model_folder(wide_field, config, tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("model") / "wide.model"
+    fit_tiled(wide_field, folder, config, executor=SerialExecutor())
+    return folder
+
+
+def test_a_tiled_fit_writes_one_state_per_tile_and_the_images_once(model_folder,
+                                                                    wide_field) -> None:
+    manifest = json.loads((model_folder / "model.json").read_text())
+    assert manifest["format_version"] == MODEL_FORMAT_VERSION == 3
+    assert manifest["tiling"] == {"tile_size": 64, "halo": 64, "tiles": 4}
+    assert manifest["shape"] == [64, 256, 3] and manifest["counts"]["measured"] == 12
+    tiles = sorted(p.name for p in (model_folder / "data.zarr" / "tiles").iterdir()
+                   if p.is_dir())
+    assert tiles == ["00000", "00001", "00002", "00003"]
+    model = load_model(model_folder)
+    assert isinstance(model, TiledSuperresModel)
+    np.testing.assert_array_equal(np.asarray(model.images), wide_field.images)
+    assert not list(model_folder.parent.glob(".*relume-work*"))   # no work folder left
+    crop = model.tile_model(1)
+    assert crop.shape == (64, 192, 3) and crop.origin == (0, 0)   # the tile and its halo
+    assert model.tile_model(2).origin == (0, 64)
+
+
+def test_rendering_a_dense_direction_gives_the_tiled_upsampling_bytes(model_folder,
+                                                                       dense) -> None:
+    model = load_model(model_folder)
+    for k in (3, model.n_measured + 2, model.k - 1):             # measured and synthesised
+        np.testing.assert_array_equal(model.render(model.directions[k]),
+                                      np.asarray(dense.images[k]))
+
+
+def test_point_disc_and_environment_lights_equal_the_dense_field_relit(model_folder,
+                                                                        dense) -> None:
+    model, linear = load_model(model_folder), relight.fit(dense, "linear")
+    np.testing.assert_allclose(model.render(QUERY), linear.render(QUERY), atol=1e-5)
+    np.testing.assert_allclose(relight.render_disc(model, QUERY, 12),
+                               relight.render_disc(linear, QUERY, 12), atol=1e-5)
+    envmap = np.random.default_rng(3).uniform(0, 1, (8, 16, 3)).astype(np.float32)
+    np.testing.assert_allclose(relight.render_envmap(model, envmap),
+                               relight.render_envmap(linear, envmap), rtol=1e-4, atol=1e-4)
+    below = model.render([0.6, 0.0, -0.8])
+    assert below.shape == model.shape and not below.any()          # a dome sees nothing there
+
+
+def test_tiles_on_worker_processes_give_the_same_image(model_folder, monkeypatch) -> None:
+    serial = load_model(model_folder).render(QUERY)
+    monkeypatch.setattr(TiledSuperresModel, "tiles_cached", lambda self: 1)  # not all held
+    with ProcessExecutor(2) as executor:
+        model = load_model(model_folder, executor=executor)
+        np.testing.assert_array_equal(model.render(QUERY), serial)
+        np.testing.assert_array_equal(model.render(np.stack([QUERY, QUERY]))[1], serial)
+
+
+def test_upsampling_a_tiled_model_gives_the_tiled_upsampling_bytes(model_folder, dense,
+                                                                   tmp_path: Path) -> None:
+    output = tmp_path / "from-model.zarr"
+    summary = upsample_model(load_model(model_folder), output, executor=SerialExecutor())
+    assert summary.seconds["segmentation"] == 0.0                  # nothing fitted again
+    np.testing.assert_array_equal(np.asarray(load_zarr(output).images),
+                                  np.asarray(dense.images))
+
+
+def test_a_killed_fit_resumes_with_only_the_unfinished_tiles(wide_field, config, model_folder,
+                                                             tmp_path: Path,
+                                                             monkeypatch) -> None:
+    output = tmp_path / "resumed.model"
+    assert fit_tiled(wide_field, output, config, executor=SerialExecutor(),
+                     stop_after="tiles-partial") is None
+    assert not output.exists()
+    computed = []
+    tile_task = tiling._tile_task
+
+    def counting_task(tile, inputs):
+        computed.append(tile.index)
+        return tile_task(tile, inputs)
+
+    monkeypatch.setattr(tiling, "_tile_task", counting_task)
+    model = fit_tiled(wide_field, output, config, executor=SerialExecutor(), resume=True)
+    assert computed == [2, 3]
+    np.testing.assert_array_equal(model.render(QUERY), load_model(model_folder).render(QUERY))
+
+
+def test_what_a_tiled_model_cannot_do_is_refused_with_the_way_round(model_folder,
+                                                                     tmp_path: Path) -> None:
+    model = load_model(model_folder)
+    with pytest.raises(ModelError, match="layers=True needs one tile's model"):
+        model.render(QUERY, layers=True)
+    assert model.tile_model(0).render(QUERY, layers=True).image.shape == (64, 128, 3)
+    with pytest.raises(ModelError, match="fitted with other settings"):
+        model.with_config(model.config.with_overrides({"tiling.tile_size": 128}))
+    assert model.with_config(model.config.with_overrides({"priors.enabled": True})).config \
+        .priors.enabled
+    broken = tmp_path / "broken.model"
+    shutil.copytree(model_folder, broken)
+    shutil.rmtree(broken / "data.zarr" / "tiles" / "00002")
+    with pytest.raises(ModelError, match=r"00002: cannot read tile 2 of the model .*relume fit"):
+        load_model(broken).render(QUERY)
+
+
+def test_cli_fits_tile_by_tile_and_relights_and_upsamples_the_model(tmp_path: Path) -> None:
+    capture = save_scene_capture(tmp_path / "capture", 160, 64, 10)
+    options = ["--levels", "1", "--no-priors", "--tile-size", "64", "--workers", "1"]
+    fitted = run_cli("fit", capture, "-o", tmp_path / "m.model", *options)
+    assert fitted.exit_code == 0, fitted.output
+    assert "tiles: 3 of 64 px with a 64 px halo" in fitted.output
+    assert not list(tmp_path.glob(".*"))              # neither work folder nor decoded store
+    relit = run_cli("relight", tmp_path / "m.model", "--light", "0.3,0.2,0.93",
+                    "-o", tmp_path / "relit.exr")
+    assert relit.exit_code == 0, relit.output
+    from relume.imageio import read_image
+
+    model = load_model(tmp_path / "m.model")
+    np.testing.assert_allclose(read_image(tmp_path / "relit.exr")[0], model.render(QUERY),
+                               rtol=1e-6, atol=1e-6)
+    from_model = run_cli("upsample", tmp_path / "m.model", "-o", tmp_path / "a.zarr",
+                         "--workers", "1")
+    from_capture = run_cli("upsample", capture, "-o", tmp_path / "b.zarr", *options)
+    assert from_model.exit_code == 0 and from_capture.exit_code == 0, from_model.output
+    np.testing.assert_array_equal(np.asarray(load_zarr(tmp_path / "a.zarr").images),
+                                  np.asarray(load_zarr(tmp_path / "b.zarr").images))
