@@ -909,13 +909,12 @@ def fit_command(capture, output, levels, no_priors, tile_size, memory_limit, res
                   overwrite=overwrite)
     config = method_config(config_file, levels, no_priors)
     config = config.with_overrides(_tiling_overrides(None, tile_size, memory_limit))
-    with loaded_for_upsample(capture, output, config, load_kw) as field:
+    with loaded_for_upsample(capture, output, config, load_kw, disk_estimate_of) as field:
         if not config.tiling.tiles_image(*field.shape[:2]):
             with executor_for(config, workers, backend, start_method, scheduler) as executor:
                 model = fit_superres(field, config, executor, progress=True)
             model.save(output, overwrite=overwrite)
         else:
-            check_free_space(output, *disk_estimate_of((field.n,) + field.shape, config))
             if scheduler is None:
                 workers = tile_workers(field.n, field.shape[2], config, workers)
             echo_tile_estimate(field, config, workers)
@@ -1034,11 +1033,14 @@ def echo_tile_estimate(field, config, workers) -> None:
 
 
 @contextmanager
-def loaded_for_upsample(capture, output, config, load_kw: dict):
-    """The capture of ``relume upsample``: in memory, or -- when it is larger than one tile
-    (``config.tiling``) -- decoded one image at a time into a zarr store beside the output
-    (:func:`relume.capture.load_into_store`), so that memory never holds the whole field; the
-    store is removed when the run ends, however it ends (a resumed run decodes again)."""
+def loaded_for_upsample(capture, output, config, load_kw: dict, disk_estimate=None):
+    """The capture of ``relume upsample`` and ``relume fit``: in memory, or -- when it is
+    larger than one tile (``config.tiling``) -- decoded one image at a time into a zarr store
+    beside the output (:func:`relume.capture.load_into_store`), so that memory never holds the
+    whole field; the store is removed when the run ends, however it ends (a resumed run
+    decodes again). Before the decoding the free disk space is checked against
+    ``disk_estimate(shape, config)`` (default the dense field's,
+    :func:`relume.dense_output.disk_estimate_of`)."""
     from relume.capture import load_into_store, shape_on_load
     from relume.dense_output import disk_estimate_of
     from relume.outputs import remove_path, work_folder
@@ -1048,7 +1050,8 @@ def loaded_for_upsample(capture, output, config, load_kw: dict):
     if shape is None or not config.tiling.tiles_image(*shape[1:3]):
         yield _load(capture, command="upsample", **load_kw)
         return
-    check_free_space(output, *disk_estimate_of(shape, config.for_image(*shape[1:3])))
+    estimate = disk_estimate or disk_estimate_of
+    check_free_space(output, *estimate(shape, config.for_image(*shape[1:3])))
     # (before the decoding, which takes minutes at 24 MP)
     store = work_folder(output).with_name(work_folder(output).name + "-capture.zarr")
     remove_path(store)

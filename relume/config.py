@@ -721,6 +721,11 @@ class ExecutionConfig(Section):
     memory_limit : memory (MiB) the tiles of ``relume upsample`` may use together; it bounds
         how many tiles run at once (at least one; 0: as many as there are workers). Never
         changes a result byte (issue 14, ``--memory-limit``).
+    cache_tiles : tiles' fitted states a model fitted tile by tile
+        (:class:`relume.tiled_model.TiledSuperresModel`) keeps in this process between frames
+        (count, at least 1; each about :func:`relume.tiling.tile_memory_bytes`' stacks). A
+        model of more tiles renders them on the executor, each worker reading one tile at a
+        time, so one frame's memory stays that of a few tiles whatever the image size.
     """
 
     key: ClassVar[str] = "execution"
@@ -731,6 +736,7 @@ class ExecutionConfig(Section):
     scheduler: str | None = setting(None)
     cache_images: int = setting(256, 0)
     memory_limit: int = setting(0, 0)
+    cache_tiles: int = setting(2, 1)
 
 
 # ---------------------------------------------------------------------------------------------

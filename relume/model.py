@@ -42,7 +42,10 @@ array                  shape, dtype                chunks
                                                     ``ps_albedo``, ``ps_confidence``
 =====================  ==========================  =========================================
 
-Nothing is pickled: the manifest is JSON and the arrays are plain numbers.
+Nothing is pickled: the manifest is JSON and the arrays are plain numbers. A capture larger
+than one spatial tile is fitted tile by tile instead (``relume fit``; ``format_version`` 3,
+:mod:`relume.tiled_model`): one such group per tile, over the tile's crop, and
+:func:`load_model` returns a :class:`relume.tiled_model.TiledSuperresModel`.
 """
 
 from __future__ import annotations
@@ -59,7 +62,7 @@ from relume.config import DEFAULTS, Config
 from relume.errors import ModelError
 from relume.executor import Executor, SerialExecutor, open_executor
 from relume.field import ReflectanceField
-from relume.relight import RelightingModel, _broadcast_channels
+from relume.relight import RelightingModel, _broadcast_channels, coefficient_images
 from relume.report import mean_or_none
 from relume.sphere import DROP_BELOW
 from relume.workfolder import METHOD_VERSION, field_hash, file_hashes
@@ -201,7 +204,7 @@ class SuperresModel(RelightingModel):
         :class:`relume.mixing.Mixer` (None: the paper's images alone). Returns ``self``."""
         self.mixer = mixer
 
-        self.images = np.asarray(field.images, dtype=np.float32)
+        self.images = coefficient_images(field.images)   # a lazy array stays on disk
         self.diffuse = np.asarray(diffuse, dtype=np.float32)
         self.maps = maps
         self.names = list(field.names)
@@ -578,8 +581,8 @@ def _measured_sbar(maps, config: Config) -> np.ndarray:
 # The store
 # ---------------------------------------------------------------------------------------------
 
-def _image_chunks(shape) -> tuple:
-    return (1, min(TILE, shape[1]), min(TILE, shape[2]), shape[3])
+def _image_chunks(shape, side: int = TILE) -> tuple:
+    return (1, min(side, shape[1]), min(side, shape[2]), shape[3])
 
 
 def _create_root(path: Path, version: int):
@@ -591,27 +594,29 @@ def _create_root(path: Path, version: int):
     return root
 
 
-def create_image_array(group, name: str, shape) -> "zarr.Array":
+def create_image_array(group, name: str, shape, side: int = TILE) -> "zarr.Array":
     """An (n, H, W, C) float32 array of a model store, one chunk per image and
-    :data:`TILE`-pixel tile."""
+    ``side``-pixel tile."""
     return group.create_array(name, shape=tuple(shape), dtype="float32",
-                              chunks=_image_chunks(shape))
+                              chunks=_image_chunks(shape, side))
 
 
-def write_state(model: SuperresModel, root, images: bool = True) -> None:
+def write_state(model: SuperresModel, root, images: bool = True, side: int = TILE) -> None:
     """Write the fitted state of ``model`` into the zarr group ``root`` (the arrays of the
     module docstring; ``images=False`` leaves out the measured images, which a tiled model
-    keeps once for the whole image)."""
+    keeps once for the whole image), its images and maps in chunks of ``side`` pixels (a
+    tiled model's tile, always read whole, takes one chunk per image: zarr's cost per chunk
+    read is then paid once per image, not per 256-pixel square)."""
     maps = model.maps
     h, w, c = model.shape
     stacks = (("images", model.images),) if images else ()
     for name, stack in stacks + (("diffuse", model.diffuse),):
-        array = create_image_array(root, name, stack.shape)
+        array = create_image_array(root, name, stack.shape, side)
         for i in range(len(stack)):
             array[i] = stack[i]
     width = (w + 7) // 8
     lit = root.create_array("lit", shape=(model.k, h, width), dtype="uint8",
-                            chunks=(1, min(TILE, h), min(TILE // 8, width)))
+                            chunks=(1, min(side, h), min(max(side // 8, 1), width)))
     for start in range(0, model.k, 256):
         block = maps.lit_all(np.arange(start, min(start + 256, model.k)))
         lit[start:start + len(block)] = np.packbits(block, axis=2)
@@ -632,7 +637,7 @@ def write_state(model: SuperresModel, root, images: bool = True) -> None:
         image = getattr(maps, name)
         if image is not None:
             root.create_array(name, data=np.asarray(image, np.float32),
-                              chunks=(min(TILE, h), min(TILE, w)))
+                              chunks=(min(side, h), min(side, w)))
     if model.mixer is not None:
         group = root.create_group("mixing")
         for name, array in _mixer_arrays(model.mixer).items():

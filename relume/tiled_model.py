@@ -18,9 +18,11 @@ On disk (``format_version`` 3, the manifest's ``tiling`` names the grid)::
                           (:mod:`relume.model`) but ``images``, over the tile's crop; its
                           attributes the crop's shape, position and the tile's edge reports
 
-A tile's crop is read when a render needs it and kept in a small least-recently-used cache
-(as many tiles as half the available memory holds, at least one); a render of more tiles
-than that runs its tiles on the executor. The cache never changes a result.
+A tile's crop is read when a render needs it (its measured images only as far as the frame
+needs them, when the model mixes in no other predictor) and kept in a small
+least-recently-used cache (``execution.cache_tiles``); a model of more tiles than that renders
+its tiles on the executor, each worker reading one at a time. The cache never changes a
+result.
 """
 
 from __future__ import annotations
@@ -158,7 +160,7 @@ def write_tile_state(model, store: Path, tile: Tile) -> None:
     group = zarr.open_group(str(_tile_group(store, tile.index)), mode="w")
     group.attrs.update({"shape": list(model.shape), "origin": list(tile.origin),
                         **model.state_facts()})
-    write_state(model, group, images=False)
+    write_state(model, group, images=False, side=max(model.shape[:2]))
 
 
 def read_tile_model(folder: Path, tile: Tile, config: Config | None = None,
@@ -178,7 +180,9 @@ def read_tile_model(folder: Path, tile: Tile, config: Config | None = None,
     try:
         facts = dict(zarr.open_group(str(group), mode="r").attrs)
         root = zarr.open_group(str(Path(folder) / STORE), mode="r")
-        images = np.asarray(root["images"][(slice(None),) + tile.crop], np.float32)
+        images = CropImages(root["images"], tile.crop)
+        if facts.get("mixing") is not None:     # the mixer's predictors read every image
+            images = images[:]
     except Exception as error:  # zarr raises many kinds for a missing or broken store
         raise ModelError(f"{group}: cannot read tile {tile.index} of the model "
                          f"({type(error).__name__}: {error}); refit the model with "
@@ -194,6 +198,29 @@ def read_tile_model(folder: Path, tile: Tile, config: Config | None = None,
     if config is not None and config.method_dict() != stored.method_dict():
         model = model.with_config(config)
     return model
+
+
+class CropImages:
+    """The measured images of one tile's crop, read from the model's whole-image array one
+    image at a time as a render needs them (an array-like of shape (n, h, w, C))."""
+
+    def __init__(self, array, crop: tuple[slice, slice]) -> None:
+        self.array, self.crop = array, crop
+        rows, cols = crop
+        self.shape = (array.shape[0], rows.stop - rows.start, cols.stop - cols.start,
+                      array.shape[3])
+        self.ndim, self.dtype = 4, np.dtype(np.float32)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return np.asarray(self[:], dtype)
+
+    def __getitem__(self, key) -> np.ndarray:
+        if isinstance(key, tuple):
+            raise TypeError("CropImages reads whole images: index with one light or a slice")
+        return np.asarray(self.array[(key,) + self.crop], np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -303,14 +330,9 @@ class TiledSuperresModel(RelightingModel):
     # --- tiles -----------------------------------------------------------------------------
 
     def tiles_cached(self) -> int:
-        """How many tiles' models are kept in memory between calls: as many as half the
-        available memory holds (:func:`relume.tiling.tile_memory_bytes`), at least one."""
-        from relume.memory import GIB, available_bytes
-        from relume.tiling import tile_memory_bytes
-
-        each = tile_memory_bytes(self.n_measured, self.shape[2], self.config)
-        available = available_bytes() or 4 * GIB
-        return max(1, int(available // 2 // each))
+        """How many tiles' models are kept in this process between calls
+        (``execution.cache_tiles``); a model of more tiles renders on the executor."""
+        return int(self.config.execution.cache_tiles)
 
     def tile_model(self, index: int):
         """The :class:`relume.model.SuperresModel` of tile ``index``'s crop (cached)."""

@@ -19,6 +19,11 @@ spatial tile instead:
 3. the dense store becomes the output: the zarr store itself, or EXR / 16-bit PNG images
    written from it one image at a time.
 
+``relume fit`` runs the same two stages but keeps each tile's fitted state instead of
+synthesising (:mod:`relume.tiled_model`), and ``relume upsample MODEL`` of such a model only
+synthesises, tile by tile: :func:`fit_tile` and :func:`synthesise_tile` are the two halves of
+a tile's task.
+
 The dense directions depend only on the light directions
 (:func:`relume.upsampling.dense_lights`), so every tile makes the same ones. The random
 draws of the patch searches are keyed by the position in the whole image
@@ -265,7 +270,8 @@ def run_tiles(field, tiles: list[Tile], context, work, config: Config, executor:
                   fitted=None if fitted is None else str(fitted))
     bar = progress_of(total=len(todo), desc="tiles", unit="tile", enabled=progress)
     try:
-        for tile, result in zip(todo, counted(executor.map(_tile_task, todo, inputs, 1), bar)):
+        # (the results first: zip then asks them once more, and the bar counts the last tile)
+        for result, tile in zip(counted(executor.map(_tile_task, todo, inputs, 1), bar), todo):
             for store in (dense, model_store):
                 if store is not None:
                     sync_tree(store)

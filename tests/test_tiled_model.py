@@ -167,3 +167,14 @@ def test_cli_fits_tile_by_tile_and_relights_and_upsamples_the_model(tmp_path: Pa
     assert from_model.exit_code == 0 and from_capture.exit_code == 0, from_model.output
     np.testing.assert_array_equal(np.asarray(load_zarr(tmp_path / "a.zarr").images),
                                   np.asarray(load_zarr(tmp_path / "b.zarr").images))
+
+
+def test_cli_refuses_a_tiled_fit_the_disk_cannot_hold_before_decoding(tmp_path: Path,
+                                                                       monkeypatch) -> None:
+    capture = save_scene_capture(tmp_path / "capture", 160, 64, 6)
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr("shutil.disk_usage", lambda path: usage._replace(free=1000))
+    refused = run_cli("fit", capture, "-o", tmp_path / "m.model", "--tile-size", "64")
+    assert refused.exit_code != 0
+    assert "disk space" in refused.output and "the model of 6 images of 160x64" in refused.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["capture"]
