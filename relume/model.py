@@ -241,10 +241,7 @@ class SuperresModel(RelightingModel):
 
     def measured_field(self) -> ReflectanceField:
         """The measured capture the model was fitted to (its images, directions and names)."""
-        return ReflectanceField(self.images, self.measured_directions, self.names,
-                                metadata={"source": self.inputs.get("source", ""),
-                                          "file_hashes": dict(self.inputs.get("files", {})),
-                                          "full_sphere": self.full_sphere})
+        return measured_field_of(self)
 
     def _fitted(self) -> None:
         if self.maps is None:
@@ -508,6 +505,16 @@ class SuperresModel(RelightingModel):
         return (f"<SuperresModel superres: {self.n_measured} measured + "
                 f"{self.k - self.n_measured} synthesised directions of {self.shape}, "
                 f"{len(self._cache)}/{self.cache_size} cached>")
+
+
+def measured_field_of(model) -> ReflectanceField:
+    """The measured capture of a fitted model (untiled or tiled): its ``images``,
+    ``measured_directions`` and ``names``, and in the metadata its source, the source files'
+    hashes and whether it covers the full sphere."""
+    return ReflectanceField(model.images, model.measured_directions, model.names,
+                            metadata={"source": model.inputs.get("source", ""),
+                                      "file_hashes": dict(model.inputs.get("files", {})),
+                                      "full_sphere": model.full_sphere})
 
 
 def fit_superres(field: ReflectanceField, config: Config | None = None,

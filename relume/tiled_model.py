@@ -347,10 +347,9 @@ class TiledSuperresModel(RelightingModel):
 
     def measured_field(self) -> ReflectanceField:
         """The measured capture, its images left in the model's store (a lazy array)."""
-        return ReflectanceField(self.images, self.measured_directions, self.names,
-                                metadata={"source": self.inputs.get("source", ""),
-                                          "file_hashes": dict(self.inputs.get("files", {})),
-                                          "full_sphere": self.full_sphere})
+        from relume.model import measured_field_of
+
+        return measured_field_of(self)
 
     def with_config(self, config: Config, guided=None) -> "TiledSuperresModel":
         """The same model under another configuration sharing its fit

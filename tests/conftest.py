@@ -79,3 +79,19 @@ def save_scene_capture(folder, width: int, height: int, lights: int):
     relume.save(render_field(default_scene(width=width, height=height),
                              dome_directions(lights)), folder)
     return folder
+
+
+@pytest.fixture
+def counted_tiles(monkeypatch) -> list:
+    """The indices of the tiles whose task runs (:mod:`relume.tiling`), in order."""
+    from relume import tiling
+
+    computed = []
+    tile_task = tiling._tile_task
+
+    def counting_task(tile, inputs):
+        computed.append(tile.index)
+        return tile_task(tile, inputs)
+
+    monkeypatch.setattr(tiling, "_tile_task", counting_task)
+    return computed

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli, save_scene_capture
-from relume import relight, tiling
+from relume import relight
 from relume.capture import load_zarr
 from relume.config import Config
 from relume.errors import ModelError
@@ -111,19 +111,12 @@ def test_upsampling_a_tiled_model_gives_the_tiled_upsampling_bytes(model_folder,
 
 def test_a_killed_fit_resumes_with_only_the_unfinished_tiles(wide_field, config, model_folder,
                                                              tmp_path: Path,
-                                                             monkeypatch) -> None:
+                                                             request) -> None:
     output = tmp_path / "resumed.model"
     assert fit_tiled(wide_field, output, config, executor=SerialExecutor(),
                      stop_after="tiles-partial") is None
     assert not output.exists()
-    computed = []
-    tile_task = tiling._tile_task
-
-    def counting_task(tile, inputs):
-        computed.append(tile.index)
-        return tile_task(tile, inputs)
-
-    monkeypatch.setattr(tiling, "_tile_task", counting_task)
+    computed = request.getfixturevalue("counted_tiles")   # counting from here on
     model = fit_tiled(wide_field, output, config, executor=SerialExecutor(), resume=True)
     assert computed == [2, 3]
     np.testing.assert_array_equal(model.render(QUERY), load_model(model_folder).render(QUERY))

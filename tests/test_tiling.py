@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from conftest import run_cli, save_scene_capture
-from relume import tiling
 from relume.capture import load_zarr
 from relume.config import Config
 from relume.errors import ConfigError
@@ -129,7 +128,7 @@ def test_tiles_beyond_the_halo_stay_close_to_untiled(wide_field, untiled_images,
 
 
 def test_a_killed_run_resumes_with_only_the_unfinished_tiles(wide_field, untiled_images,
-                                                             tmp_path: Path, monkeypatch) -> None:
+                                                             tmp_path: Path, request) -> None:
     output, config = tmp_path / "tiled.zarr", tiled_config(64)
     upsample(wide_field, output, config, executor=SerialExecutor(), stop_after="tiles-partial")
     assert not output.exists()
@@ -137,14 +136,7 @@ def test_a_killed_run_resumes_with_only_the_unfinished_tiles(wide_field, untiled
                       .iterdir())
     assert finished == ["00000.json", "00001.json"]
 
-    computed = []
-    tile_task = tiling._tile_task
-
-    def counting_task(tile, inputs):
-        computed.append(tile.index)
-        return tile_task(tile, inputs)
-
-    monkeypatch.setattr(tiling, "_tile_task", counting_task)
+    computed = request.getfixturevalue("counted_tiles")   # counting from here on
     summary = upsample(wide_field, output, config, executor=SerialExecutor(), resume=True)
     assert computed == [2, 3]
     assert summary.synthesised == len(untiled_images) - wide_field.n
