@@ -2,7 +2,8 @@
 then point-light frames from the model in fresh processes (``relume relight MODEL``).
 
 The capture is ``benchmarks/scale.py``'s cached ``analytic-1mp`` (1155 x 866, 60 dome
-lights, JPEG; made first when missing). Measured, with the peak RSS of each command and its
+lights, JPEG; made first when missing), or ``analytic-6mp`` (2828 x 2121, 30 tiles) with
+``--megapixels 6``. Measured, with the peak RSS of each command and its
 workers (:class:`scale.MemoryPeaks`):
 
 * ``relume fit CAPTURE --levels 1 --no-priors --workers 2`` (6 tiles of 512 px): wall time,
@@ -17,7 +18,7 @@ workers (:class:`scale.MemoryPeaks`):
 From the frames' cost per tile it projects the point-light frame of a 24 MP capture (96
 tiles of 512 px) on 2 workers; the issue's target is <= 15 s and <= 2 GB.
 
-    python benchmarks/tiled_model.py [--check] [--out out/tiled_model]
+    python benchmarks/tiled_model.py [--check] [--megapixels 6] [--out out/tiled_model]
 """
 
 from __future__ import annotations
@@ -62,12 +63,14 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=scale.ROOT / "out" / "tiled_model")
     parser.add_argument("--check", action="store_true",
                         help="also upsample the capture and compare the frames with it")
+    parser.add_argument("--megapixels", type=float, default=1.0,
+                        help="the analytic capture's size (scale.py's cache: 1 or 6 MP)")
     args = parser.parse_args()
     from relume.capture import parse_lp
 
     args.out.mkdir(parents=True, exist_ok=True)
-    capture = scale.ensure_capture(scale._analytic(1), scale.OUT / "captures")
-    model = args.out / "analytic-1mp.model"
+    capture = scale.ensure_capture(scale._analytic(args.megapixels), scale.OUT / "captures")
+    model = args.out / f"{capture.name}.model"
     fit = measured(cli_command("fit", capture, "-o", model, "--levels", 1, "--no-priors",
                           "--workers", 2, "--overwrite"), args.out / "fit.log")
     fit.update(scale.parse_stages((args.out / "fit.log").read_text()),
@@ -85,7 +88,7 @@ def main() -> None:
     manifest = json.loads((model / "model.json").read_text())
     tiles = manifest["tiling"]["tiles"]
     report(fit, frames, tiles, manifest["shape"])
-    (args.out / "results.json").write_text(json.dumps({"fit": fit, "frames": frames,
+    (args.out / f"{capture.name}.json").write_text(json.dumps({"fit": fit, "frames": frames,
                                                        "tiles": tiles}, indent=1,
                                                       default=float) + "\n")
 

@@ -65,7 +65,7 @@ def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
     zarr store: :func:`relume.capture.load_into_store`); it is read one tile's crop at a time.
     Returns the model, read back from ``output`` (None when ``stop_after="tiles-partial"``
     stopped it after half of the tiles, as tests of resuming do)."""
-    from relume.model import MANIFEST, STORE, UNTILED_FORMAT_VERSION, _create_root
+    from relume.model import MANIFEST, MODEL_FORMAT_VERSION, STORE, _create_root
     from relume.outputs import check_output, replace_output, remove_path
     from relume.report import RunSummary
     from relume.tiling import combine_results, context_stage, run_tiles
@@ -73,7 +73,8 @@ def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
 
     output = check_output(Path(output), overwrite)
     work = WorkFolder.for_output(output)
-    work.open(field_hash(field), config_hash(config), resume)
+    input_hash = field_hash(field)     # (reads every image: once)
+    work.open(input_hash, config_hash(config), resume)
     folder = work.path / "model"
     store = folder / STORE
     height, width = field.shape[:2]
@@ -86,7 +87,7 @@ def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
         echo(f"context: {summary.seconds['context']:.1f} s ({len(tiles)} tiles of "
              f"{config.tiling.tile_size} px with a {config.tiling.halo} px halo)")
         if not work.done("measured"):
-            root = _create_root(store, UNTILED_FORMAT_VERSION + 1)
+            root = _create_root(store, MODEL_FORMAT_VERSION)
             root.create_group(TILES_GROUP)
             _copy_measured(field, root)
             work.finish("measured")
@@ -103,7 +104,7 @@ def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
 
     root = zarr.open_group(str(store), mode="r+")
     root.create_array("directions", data=directions, overwrite=True)
-    manifest = _manifest(field, config, lights, tiles, field_hash(field), file_hashes(field))
+    manifest = _manifest(field, config, lights, tiles, input_hash, file_hashes(field))
     (folder / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     replace_output(folder, output)
     remove_path(work.path)
@@ -131,11 +132,11 @@ def _manifest(field, config: Config, lights, tiles: list[Tile], input_hash: str,
               files: dict) -> dict:
     """``model.json`` of a tiled model (the untiled manifest's keys, plus ``tiling``)."""
     from relume import __version__
-    from relume.model import MODEL_FORMAT, UNTILED_FORMAT_VERSION
+    from relume.model import MODEL_FORMAT, MODEL_FORMAT_VERSION
     from relume.workfolder import METHOD_VERSION
 
     return {
-        "format": MODEL_FORMAT, "format_version": UNTILED_FORMAT_VERSION + 1,
+        "format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION,
         "relume_version": __version__, "method_version": METHOD_VERSION,
         "config": config.method_dict(),
         "input": {"source": str(field.metadata.get("source", "")), "hash": input_hash,

@@ -171,3 +171,16 @@ def test_cli_refuses_a_tiled_fit_the_disk_cannot_hold_before_decoding(tmp_path: 
     assert refused.exit_code != 0
     assert "disk space" in refused.output and "the model of 6 images of 160x64" in refused.output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["capture"]
+
+
+def test_a_mixing_model_keeps_each_tiles_mixer_and_renders_the_tiled_upsampling(
+        tmp_path: Path) -> None:
+    field = render_field(default_scene(width=128, height=64), dome_directions(12))
+    config = Config().with_overrides(dict(FAST, **{"mixing.superres": True}))
+    upsample(field, tmp_path / "dense.zarr", config, executor=SerialExecutor())
+    fit_tiled(field, tmp_path / "mixed.model", config, executor=SerialExecutor())
+    model = load_model(tmp_path / "mixed.model")
+    assert model.tile_model(1).mixer is not None
+    k = model.n_measured + 1
+    np.testing.assert_array_equal(model.render(model.directions[k]),
+                                  np.asarray(load_zarr(tmp_path / "dense.zarr").images[k]))
