@@ -15,8 +15,8 @@ workers (:class:`scale.MemoryPeaks`):
   at the same light (they must agree within 1e-5), when ``--check`` is given (it runs the
   upsampling too, about 9 minutes more).
 
-From the frames' cost per tile it projects the point-light frame of a 24 MP capture (96
-tiles of 512 px) on 2 workers; the issue's target is <= 15 s and <= 2 GB.
+From the frames' wall time per tile it projects the point-light frame of a 24 MP capture
+(108 tiles of 512 px) on the same 2 workers; the issue's target is <= 15 s and <= 2 GB.
 
     python benchmarks/tiled_model.py [--check] [--megapixels 6] [--out out/tiled_model]
 """
@@ -131,9 +131,9 @@ def report(fit: dict, frames: dict, tiles: int, shape) -> None:
         math.ceil(math.sqrt(TARGET_MEGAPIXELS * 1e6 * 4 / 3) / TARGET_TILE)
     worst = max(f["wall_seconds"] for f in frames.values())
     print(f"projection: a point-light frame of a {TARGET_MEGAPIXELS:g} MP model "
-          f"({target_tiles} tiles) at the worst frame's cost per tile, on 2 workers: "
-          f"about {worst / tiles * target_tiles / 2:.0f} s (target <= 15 s); the frame "
-          f"itself is {TARGET_MEGAPIXELS * 1e6 * 3 * 4 / GIB:.2f} GiB of float32")
+          f"({target_tiles} tiles) at the worst frame's wall seconds per tile (its tiles ran "
+          f"on 2 workers): about {worst / tiles * target_tiles:.0f} s (target <= 15 s); the "
+          f"frame itself is {TARGET_MEGAPIXELS * 1e6 * 3 * 4 / GIB:.2f} GiB of float32")
 
 
 if __name__ == "__main__":

@@ -48,7 +48,8 @@ from relume.config import Config
 from relume.executor import Executor
 from relume.field import ReflectanceField
 
-__all__ = ["Tile", "tile_count", "tile_grid", "tile_memory_bytes", "tile_workers", "tiles_at_once",
+__all__ = ["Tile", "combine_results", "context_stage", "fit_tile", "run_tiles", "synthesise_tile",
+           "tile_count", "tile_grid", "tile_memory_bytes", "tile_workers", "tiles_at_once",
            "upsample_tiled"]
 
 #: The dense store and the masks of the work folder.
@@ -249,8 +250,8 @@ def _create_dense_store(path: Path, count: int, shape, config: Config) -> None:
 
 
 def run_tiles(field, tiles: list[Tile], context, work, config: Config, executor: Executor,
-               progress: bool, stop_after: str | None, dense: Path | None = None,
-               model_store: Path | None = None, fitted: Path | None = None):
+              progress: bool, stop_after: str | None, dense: Path | None = None,
+              model_store: Path | None = None, fitted: Path | None = None):
     """Every tile not finished yet as a task of ``executor`` (:func:`_tile_task`, which is
     told where to write by ``dense``, ``model_store`` and where to read a fitted tile by
     ``fitted``); the results of all tiles in tile order (None when stopped early)."""
