@@ -479,7 +479,6 @@ class SuperresModel(RelightingModel):
         """The content of ``model.json``."""
         from relume import __version__
 
-        maps = self.maps
         return {
             "format": MODEL_FORMAT, "format_version": UNTILED_FORMAT_VERSION,
             "relume_version": __version__, "method_version": METHOD_VERSION,

@@ -165,17 +165,18 @@ def write_tile_state(model, store: Path, tile: Tile) -> None:
 
 
 def read_tile_model(folder: Path, tile: Tile, config: Config | None = None,
-                    executor: Executor | None = None):
+                    executor: Executor | None = None, manifest: dict | None = None):
     """The :class:`relume.model.SuperresModel` of one tile's crop of the tiled model folder
     ``folder`` (its ``origin`` set, so that it synthesises what the tiled upsampling does),
     under ``config`` when given (:meth:`SuperresModel.with_config`); ``executor`` runs its
-    syntheses of many images."""
+    syntheses of many images. ``manifest``: the folder's, already read and checked
+    (:func:`relume.model.read_manifest`; read here when None)."""
     import zarr
 
     from relume.model import (STORE, SuperresModel, _manifest_config, _read_mixer,
                               read_manifest, read_state)
 
-    manifest = read_manifest(Path(folder))
+    manifest = read_manifest(Path(folder)) if manifest is None else manifest
     stored = _manifest_config(manifest, Path(folder))
     group = _tile_group(Path(folder) / STORE, tile.index)
     try:
@@ -321,8 +322,8 @@ class TiledSuperresModel(RelightingModel):
                 result = getattr(self.tile_model(tile.index), method)(argument)
                 out[spatial + tile.core] = result[spatial + tile.inner]
             return out
-        inputs = {"folder": str(self.path), "config": self.config, "method": method,
-                  "argument": argument}
+        inputs = {"folder": str(self.path), "manifest": self.manifest, "config": self.config,
+                  "method": method, "argument": argument}
         with open_executor(self.executor, self.config.execution) as executor:
             for tile, core in zip(self.tiles, executor.map(_tile_core, self.tiles, inputs, 1)):
                 out[spatial + tile.core] = core
@@ -340,7 +341,8 @@ class TiledSuperresModel(RelightingModel):
         if index in self._tiles:
             self._tiles.move_to_end(index)
             return self._tiles[index]
-        model = read_tile_model(self.path, self.tiles[index], self.config, self.executor)
+        model = read_tile_model(self.path, self.tiles[index], self.config, self.executor,
+                                self.manifest)
         self._tiles[index] = model
         while len(self._tiles) > self.tiles_cached():
             self._tiles.popitem(last=False)
@@ -375,7 +377,8 @@ def _tile_core(tile: Tile, inputs: dict) -> np.ndarray:
     """``method(argument)`` of one tile's model, its core (a task of the executor)."""
     from relume.executor import SerialExecutor
 
-    model = read_tile_model(Path(inputs["folder"]), tile, inputs["config"], SerialExecutor())
+    model = read_tile_model(Path(inputs["folder"]), tile, inputs["config"], SerialExecutor(),
+                            inputs["manifest"])
     result = getattr(model, inputs["method"])(inputs["argument"])
     spatial = (slice(None),) * (result.ndim - 3)
     return np.ascontiguousarray(result[spatial + tile.inner])
