@@ -18,7 +18,8 @@ workers (:class:`scale.MemoryPeaks`):
 From the frames' wall time per tile it projects the point-light frame of a 24 MP capture
 (108 tiles of 512 px) on the same 2 workers; the issue's target is <= 15 s and <= 2 GB.
 
-    python benchmarks/tiled_model.py [--check] [--megapixels 6] [--out out/tiled_model]
+    python benchmarks/tiled_model.py [--check] [--megapixels 6] [--frames-only]
+                                     [--out out/tiled_model]
 """
 
 from __future__ import annotations
@@ -65,16 +66,26 @@ def main() -> None:
                         help="also upsample the capture and compare the frames with it")
     parser.add_argument("--megapixels", type=float, default=1.0,
                         help="the analytic capture's size (scale.py's cache: 1 or 6 MP)")
+    parser.add_argument("--frames-only", action="store_true",
+                        help="time the frames of the model an earlier run fitted under --out "
+                             "(its fit figures are reprinted from that run's JSON)")
     args = parser.parse_args()
     from relume.capture import parse_lp
 
     args.out.mkdir(parents=True, exist_ok=True)
     capture = scale.ensure_capture(scale._analytic(args.megapixels), scale.OUT / "captures")
     model = args.out / f"{capture.name}.model"
-    fit = measured(cli_command("fit", capture, "-o", model, "--levels", 1, "--no-priors",
-                          "--workers", 2, "--overwrite"), args.out / "fit.log")
-    fit.update(scale.parse_stages((args.out / "fit.log").read_text()),
-               model_bytes=folder_bytes(model))
+    results = args.out / f"{capture.name}.json"
+    if args.frames_only:
+        if not (model / "model.json").is_file() or not results.is_file():
+            raise SystemExit(f"--frames-only: no model fitted under {args.out} yet (run "
+                             "without --frames-only first)")
+        fit = json.loads(results.read_text())["fit"]
+    else:
+        fit = measured(cli_command("fit", capture, "-o", model, "--levels", 1, "--no-priors",
+                                   "--workers", 2, "--overwrite"), args.out / "fit.log")
+        fit.update(scale.parse_stages((args.out / "fit.log").read_text()),
+                   model_bytes=folder_bytes(model))
     directions = np.array([entry.direction for entry in parse_lp(capture / "dirs.lp")])
     LIGHTS["measured"] = tuple(directions[int(np.argmax(directions[:, 2]))])
     frames = {}
@@ -88,9 +99,8 @@ def main() -> None:
     manifest = json.loads((model / "model.json").read_text())
     tiles = manifest["tiling"]["tiles"]
     report(fit, frames, tiles, manifest["shape"])
-    (args.out / f"{capture.name}.json").write_text(json.dumps({"fit": fit, "frames": frames,
-                                                       "tiles": tiles}, indent=1,
-                                                      default=float) + "\n")
+    results.write_text(json.dumps({"fit": fit, "frames": frames, "tiles": tiles}, indent=1,
+                                  default=float) + "\n")
 
 
 def check(capture: Path, out: Path, frames: dict) -> None:

@@ -452,7 +452,9 @@ def sweep(source, output, elevation, frames, method, compare, gif, config_file, 
           **load_kw):
     """A video of a light circling the object at one elevation, optionally beside another
     method."""
-    from relume.sweep import circle_directions, render_sweep, write_gif, write_video
+    from relume.config import DEFAULTS
+    from relume.sweep import (circle_directions, frames_at_once, render_sweep, write_gif,
+                              write_video)
 
     if Path(output).suffix.lower() != ".mp4":
         raise OptionError(f"-o {output!r} must end in .mp4 (e.g. -o sweep.mp4)")
@@ -469,7 +471,11 @@ def sweep(source, output, elevation, frames, method, compare, gif, config_file, 
     check_outputs(files=outputs, inputs={"source": source, "--config": config_file},
                   overwrite=overwrite)
     models = sweep_models(source, methods, config_file, load_kw)
-    video = render_sweep(models, circle_directions(elevation, frames), progress=True)
+    superres = models.get("superres")
+    budget = (superres.config if superres is not None else DEFAULTS).execution.sweep_memory
+    block = frames_at_once(next(iter(models.values())).shape, len(models), budget)
+    video = render_sweep(models, circle_directions(elevation, frames), progress=True,
+                         frames_at_once=block)
     write_video(video, output)
     if gif:
         write_gif(video, outputs[1])

@@ -726,6 +726,10 @@ class ExecutionConfig(Section):
         (count, at least 1; each about :func:`relume.tiling.tile_memory_bytes`' stacks). A
         model of more tiles renders them on the executor, each worker reading one tile at a
         time, so one frame's memory stays that of a few tiles whatever the image size.
+    sweep_memory : memory (MiB) of the float32 frames ``relume sweep`` renders in one call
+        (at least one frame; :func:`relume.sweep.frames_at_once`): a tiled model reads each
+        tile once per call, and the frames of a call share their dense images. Never changes
+        a frame.
     """
 
     key: ClassVar[str] = "execution"
@@ -737,6 +741,7 @@ class ExecutionConfig(Section):
     cache_images: int = setting(256, 0)
     memory_limit: int = setting(0, 0)
     cache_tiles: int = setting(2, 1)
+    sweep_memory: int = setting(512, 1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -102,3 +102,50 @@ class ReflectanceField:
                               f"and {len(test)} test lights; each needs at least "
                               f"{MIN_HOLDOUT_LIGHTS} ({fix})")
         return self.subset(train), self.subset(test)
+
+
+class StoredImages:
+    """An (n, h, w, C) float32 stack of images left in a zarr array (optionally a ``crop`` of
+    it), read one image at a time on first use and then kept: a render reads only the lights
+    it needs (a point light a few of the ``D`` of one tile, the SH fit's candidates). Indexed
+    with one light, a slice or a sequence of lights; its images are read-only."""
+
+    def __init__(self, array, crop: tuple[slice, slice] | None = None) -> None:
+        self.array = array
+        self.crop = crop or (slice(0, array.shape[1]), slice(0, array.shape[2]))
+        rows, cols = self.crop
+        self.shape = (array.shape[0], rows.stop - rows.start, cols.stop - cols.start,
+                      array.shape[3])
+        self.ndim, self.dtype = 4, np.dtype(np.float32)
+        self._read: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return np.asarray(self[:], dtype)
+
+    def __getitem__(self, key) -> np.ndarray:
+        if isinstance(key, (int, np.integer)):
+            return self._image(int(key))
+        if isinstance(key, slice):
+            return np.asarray(self.array[(key,) + self.crop], np.float32)
+        if isinstance(key, tuple):
+            raise TypeError("StoredImages reads whole images: index with lights, not pixels")
+        lights = np.asarray(key)
+        if lights.dtype.kind not in "iu":
+            raise TypeError(f"StoredImages: lights must be integers, got {lights.dtype}")
+        stack = np.empty((lights.size,) + self.shape[1:], np.float32)
+        for row, light in enumerate(lights.ravel()):
+            stack[row] = self._image(int(light))
+        return stack.reshape(lights.shape + self.shape[1:])
+
+    def _image(self, light: int) -> np.ndarray:
+        if not -self.shape[0] <= light < self.shape[0]:
+            raise IndexError(f"light {light} out of range for {self.shape[0]} images")
+        light %= self.shape[0]
+        if light not in self._read:
+            image = np.asarray(self.array[(light,) + self.crop], np.float32)
+            image.setflags(write=False)
+            self._read[light] = image
+        return self._read[light]

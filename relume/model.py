@@ -61,7 +61,7 @@ from relume import sphere
 from relume.config import DEFAULTS, Config
 from relume.errors import ModelError
 from relume.executor import Executor, SerialExecutor, open_executor
-from relume.field import ReflectanceField
+from relume.field import ReflectanceField, StoredImages
 from relume.relight import RelightingModel, _broadcast_channels, coefficient_images
 from relume.report import mean_or_none
 from relume.sphere import DROP_BELOW
@@ -177,6 +177,7 @@ class SuperresModel(RelightingModel):
         #: by it. None for a whole image.
         self.origin: tuple[int, int] | None = None
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._sbar_measured: np.ndarray | None = None
         self.shares: dict[int, tuple[float, float]] = {}
 
     # --- fitting ---------------------------------------------------------------------------
@@ -205,7 +206,8 @@ class SuperresModel(RelightingModel):
         self.mixer = mixer
 
         self.images = coefficient_images(field.images)   # a lazy array stays on disk
-        self.diffuse = np.asarray(diffuse, dtype=np.float32)
+        self.diffuse = diffuse if isinstance(diffuse, StoredImages) else \
+            np.asarray(diffuse, dtype=np.float32)   # a stored stack is read as renders need it
         self.maps = maps
         self.names = list(field.names)
         self.measured_directions = np.asarray(field.directions, dtype=np.float64)
@@ -215,7 +217,7 @@ class SuperresModel(RelightingModel):
                                  "hash": field_hash(field), "files": file_hashes(field)}
         self.directions = sphere.normalize(maps.directions)
         self.triangulation = sphere.triangulate(maps.directions, self.full_sphere)
-        self.sbar_measured = _measured_sbar(maps, self.config)
+        self._sbar_measured = None
         self._cache.clear()
         self.shares.clear()
         return self
@@ -242,6 +244,14 @@ class SuperresModel(RelightingModel):
     def measured_field(self) -> ReflectanceField:
         """The measured capture the model was fitted to (its images, directions and names)."""
         return measured_field_of(self)
+
+    @property
+    def sbar_measured(self) -> np.ndarray:
+        """(n, H, W) float32, the measured directions' blurred shadow maps ``Sbar`` (paper
+        6.1), computed on the first synthesis (a frame at a measured light needs none)."""
+        if self._sbar_measured is None:
+            self._sbar_measured = _measured_sbar(self.maps, self.config)
+        return self._sbar_measured
 
     def _fitted(self) -> None:
         if self.maps is None:
@@ -805,17 +815,30 @@ def _manifest_config(manifest: dict, path: Path) -> Config:
         raise ModelError(f"{path / MANIFEST}: config: {error}") from None
 
 
-def read_state(path: Path, manifest: dict, images=None):
+def _unpack_rows(lit: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Shadow maps stored with their rows packed (k, h, ceil(w/8)) as UpsampledMaps holds
+    them, packed over the flat image (k, ceil(h w / 8)); the same bytes when ``w % 8 == 0``."""
+    if w % 8 == 0:
+        return np.ascontiguousarray(lit).reshape(len(lit), h * w // 8)
+    return np.concatenate([
+        np.packbits(np.unpackbits(lit[s:s + 256], axis=2, count=w).reshape(-1, h * w), axis=1)
+        for s in range(0, len(lit), 256)])
+
+
+def read_state(path: Path, manifest: dict, images=None, lazy: bool = False):
     """``(maps, images, diffuse)`` of the fitted state in the zarr group at ``path``
     (:func:`write_state`); ``manifest`` (or a tile's facts) gives its ``shape`` and edge
-    reports; ``images``, when given, stands for a group written without them."""
+    reports; ``images``, when given, stands for a group written without them. ``lazy``: the
+    image stacks are :class:`StoredImages`, read as a render needs them."""
     import zarr
 
     from relume.upsampling import EdgeReport, SparseLayers, UpsampledMaps
 
+    stacks = ("images", "diffuse") if lazy else ()
     try:
         root = zarr.open_group(str(path), mode="r")
-        arrays = {name: np.asarray(root[name][...]) for name in root.array_keys()}
+        arrays = {name: StoredImages(root[name]) if name in stacks else
+                  np.asarray(root[name][...]) for name in root.array_keys()}
     except Exception as error:  # zarr raises many kinds for a missing or broken store
         raise ModelError(f"{path}: cannot read the model's arrays ({type(error).__name__}: "
                          f"{error}); refit the model with 'relume fit'") from None
@@ -823,10 +846,7 @@ def read_state(path: Path, manifest: dict, images=None):
         arrays["images"] = images
     shape = tuple(int(v) for v in manifest["shape"])
     h, w, _ = shape
-    lit = arrays["lit"]
-    packed = np.concatenate([
-        np.packbits(np.unpackbits(lit[s:s + 256], axis=2, count=w).reshape(-1, h * w), axis=1)
-        for s in range(0, len(lit), 256)])
+    packed = _unpack_rows(arrays["lit"], h, w)
     offsets = arrays["highlight_offsets"]
     indices, values = arrays["highlight_indices"], arrays["highlight_values"]
     layers = SparseLayers(shape, [indices[a:b] for a, b in zip(offsets[:-1], offsets[1:])],

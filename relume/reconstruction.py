@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from relume.config import DEFAULTS
+from relume.field import StoredImages
 from relume.shfit import sh_extrapolate
 from relume.sphere import DROP_BELOW, normalize
 
@@ -82,14 +83,14 @@ def _restricted(diffuse, corners, weights, sbar_c, lit_state, min_weight, pixels
     """Barycentric interpolation at the flat ``pixels`` over the corners observed in the state
     only (their Sbar above ``min_weight`` for lit, below ``1 - min_weight`` for shadowed),
     weights renormalised; returns the values (Q, C) and where at least one corner qualifies."""
-    n, c = diffuse.shape[0], diffuse.shape[-1]
+    c = diffuse.shape[-1]
     sbar_q = sbar_c.reshape(len(corners), -1)[:, pixels]
     in_state = sbar_q > min_weight if lit_state else sbar_q < 1.0 - min_weight
     wk = weights[:, None] * in_state
     total = wk.sum(axis=0)
     has = total > 0
     wk = np.divide(wk, total, out=np.zeros_like(wk), where=has).astype(np.float32)
-    samples = diffuse.reshape(n, -1, c)[np.asarray(corners)[:, None], pixels[None, :]]
+    samples = np.stack([diffuse[int(k)].reshape(-1, c)[pixels] for k in corners])
     return np.einsum("kq,kqc->qc", wk, samples), has
 
 
@@ -170,7 +171,8 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     weights : (3,) its barycentric weights.
     sbar_k : (H, W) blurred shadow map of ``k`` (:func:`relume.blurred_shadows.blurred_shadow`).
     sbar_measured : (n, H, W) blurred shadow maps of the measured directions.
-    diffuse : (n, H, W, C) highlight-free measured images ``D``.
+    diffuse : (n, H, W, C) highlight-free measured images ``D`` (an array, or a
+        :class:`relume.field.StoredImages` of which only the images used are read).
     measured_directions : (n, 3).
     sh_neighbours, min_samples, min_weight, robust, irls_iterations, max_gain, bandwidth,
     huber_k, tukey_c, slope_ridge, spread_limit, irls_tolerance :
@@ -184,7 +186,8 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     ----------
     Paper 6.1; METHOD.md "Synthesis".
     """
-    diffuse = np.asarray(diffuse, dtype=np.float32)
+    if not isinstance(diffuse, StoredImages):    # a stored stack is read as needed
+        diffuse = np.asarray(diffuse, dtype=np.float32)
     sbar_k = np.asarray(sbar_k, dtype=np.float32)
     weights = np.asarray(weights, dtype=np.float64)
     keep = weights > DROP_BELOW

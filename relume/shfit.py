@@ -263,6 +263,19 @@ def _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
                 values[q, c] = out[c]
 
 
+def _candidate_stacks(diffuse, sbar_measured, cand: np.ndarray):
+    """The kernel's flat (n, P, C) samples, (n, P) states and the rows of the candidates in
+    them: the arrays themselves, or for a stack read on demand
+    (:class:`relume.field.StoredImages`) the candidates' images alone (the same numbers)."""
+    n, h, w, c = diffuse.shape
+    if isinstance(diffuse, np.ndarray):
+        return (diffuse.reshape(n, h * w, c), np.asarray(sbar_measured).reshape(n, h * w),
+                cand)
+    samples = np.ascontiguousarray(diffuse[cand], np.float32).reshape(len(cand), h * w, c)
+    states = np.ascontiguousarray(np.asarray(sbar_measured)[cand]).reshape(len(cand), h * w)
+    return samples, states, np.arange(len(cand), dtype=np.int64)
+
+
 def _luminance_weights(channels: int) -> np.ndarray:
     if channels == 3:
         return LUMINANCE_WEIGHTS.astype(np.float64)
@@ -308,7 +321,8 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
     ----------
     direction : (3,) target direction ``k``.
     pixels : (Q,) flat pixel indices to fit.
-    diffuse : (n, H, W, C) highlight-free measured images ``D``.
+    diffuse : (n, H, W, C) highlight-free measured images ``D``: an array, or a
+        :class:`relume.field.StoredImages` (only the candidates' images are read).
     sbar_measured : (n, H, W) their blurred shadow maps.
     measured_directions : (n, 3).
     lit_state : True for ``R_lit``, False for ``R_shadowed``.
@@ -357,9 +371,10 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
         proximity = np.exp(-(angles / scale) ** 2)
     basis = np.ascontiguousarray(real_sh(measured_directions[cand], 2))
     basis_k = np.ascontiguousarray(real_sh(direction, 2)[0])
+    samples, states, rows = _candidate_stacks(diffuse, sbar_measured, cand)
     kernel = _sh_fit_kernel if may_launch_parallel_kernels() else _sh_fit_kernel_serial
-    kernel(pixels, cand, basis, basis_k, proximity, diffuse.reshape(n, h * w, c),
-           sbar_measured.reshape(n, h * w), bool(lit_state), float(min_weight),
+    kernel(pixels, rows, basis, basis_k, proximity, samples, states, bool(lit_state),
+           float(min_weight),
            int(min_samples), int(irls_iterations), _ROBUST[robust], _luminance_weights(c),
            float(max_gain), (float(huber_k), float(tukey_c), float(slope_ridge),
                              float(spread_limit), float(irls_tolerance)), values, ok)

@@ -66,7 +66,8 @@ def circle_directions(elevation_deg: float, frames: int) -> np.ndarray:
 
 
 def render_sweep(models: Mapping[str, object], directions: np.ndarray, *,
-                 labels: bool | None = None, progress: bool = False) -> np.ndarray:
+                 labels: bool | None = None, progress: bool = False,
+                 frames_at_once: int = 1) -> np.ndarray:
     """Render every direction with every model and put the panels side by side.
 
     Parameters
@@ -81,6 +82,12 @@ def render_sweep(models: Mapping[str, object], directions: np.ndarray, *,
         Write each model's label into its panel (default: when there is more than one panel).
     progress : bool
         Show a progress bar over the frames.
+    frames_at_once : int, default 1
+        Directions each model renders in one call, ``render((q, 3)) -> (q, H, W, C)`` (the
+        models of :mod:`relume.relight` take several): a model fitted tile by tile then reads
+        each tile once per call, not once per frame, and synthesises the dense images its
+        frames share once (:func:`frames_at_once` sizes it to a memory budget). The frames
+        do not depend on it.
 
     Returns
     -------
@@ -91,20 +98,45 @@ def render_sweep(models: Mapping[str, object], directions: np.ndarray, *,
     names = list(models)
     if not names:
         raise ValueError("render_sweep needs at least one model")
+    if frames_at_once < 1:
+        raise ValueError(f"frames_at_once must be at least 1, got {frames_at_once}")
     labels = len(names) > 1 if labels is None else labels
     directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
     frames = []
-    for direction in _frames(directions, progress):
-        panels = [_panel(models[name].render(direction), name if labels else None)
-                  for name in names]
-        frames.append(pad_to_even(np.concatenate(panels, axis=1)))
+    for block in _blocks(directions, int(frames_at_once), progress):
+        images = [_render_block(models[name], block) for name in names]
+        for row in range(len(block)):
+            panels = [_panel(image[row], name if labels else None)
+                      for name, image in zip(names, images)]
+            frames.append(pad_to_even(np.concatenate(panels, axis=1)))
     return np.stack(frames)
 
 
-def _frames(directions: np.ndarray, progress: bool):
+def frames_at_once(shape: tuple, panels: int, budget_mib: float) -> int:
+    """Frames a sweep renders per call within ``budget_mib`` MiB of float32 images (at least
+    one): ``panels`` images of ``shape`` (H, W, C) a frame."""
+    frame_bytes = 4 * panels * int(np.prod(shape))
+    return max(1, int(budget_mib * 2**20 // max(frame_bytes, 1)))
+
+
+def _render_block(model, block: np.ndarray) -> np.ndarray:
+    """(q, H, W, C) images of the directions ``block`` (q, 3); one call per direction when
+    q is 1, so that a renderer of single directions serves too."""
+    if len(block) == 1:
+        return np.asarray(model.render(block[0]))[None]
+    return np.asarray(model.render(block))
+
+
+def _blocks(directions: np.ndarray, size: int, progress: bool):
+    """Consecutive blocks of ``size`` directions, counted frame by frame when ``progress``."""
     from relume.progress import progress as progress_of
 
-    return progress_of(directions, desc="frames", unit="frame") if progress else directions
+    bar = progress_of(total=len(directions), desc="frames", unit="frame", enabled=progress)
+    with bar:
+        for start in range(0, len(directions), size):
+            block = directions[start:start + size]
+            yield block
+            bar.update(len(block))
 
 
 def _panel(image: np.ndarray, label: str | None) -> np.ndarray:

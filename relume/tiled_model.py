@@ -173,6 +173,7 @@ def read_tile_model(folder: Path, tile: Tile, config: Config | None = None,
     (:func:`relume.model.read_manifest`; read here when None)."""
     import zarr
 
+    from relume.field import StoredImages
     from relume.model import (STORE, SuperresModel, _manifest_config, _read_mixer,
                               read_manifest, read_state)
 
@@ -182,14 +183,14 @@ def read_tile_model(folder: Path, tile: Tile, config: Config | None = None,
     try:
         facts = dict(zarr.open_group(str(group), mode="r").attrs)
         root = zarr.open_group(str(Path(folder) / STORE), mode="r")
-        images = CropImages(root["images"], tile.crop)
+        images = StoredImages(root["images"], tile.crop)
         if facts.get("mixing") is not None:     # the mixer's predictors read every image
             images = images[:]
     except Exception as error:  # zarr raises many kinds for a missing or broken store
         raise ModelError(f"{group}: cannot read tile {tile.index} of the model "
                          f"({type(error).__name__}: {error}); refit the model with "
                          "'relume fit'") from None
-    maps, images, diffuse = read_state(group, facts, images=images)
+    maps, images, diffuse = read_state(group, facts, images=images, lazy=True)
     n = len(images)
     measured = ReflectanceField(images, maps.directions[:n], manifest["names"],
                                 metadata={"full_sphere": bool(manifest["full_sphere"])})
@@ -200,29 +201,6 @@ def read_tile_model(folder: Path, tile: Tile, config: Config | None = None,
     if config is not None and config.method_dict() != stored.method_dict():
         model = model.with_config(config)
     return model
-
-
-class CropImages:
-    """The measured images of one tile's crop, read from the model's whole-image array one
-    image at a time as a render needs them (an array-like of shape (n, h, w, C))."""
-
-    def __init__(self, array, crop: tuple[slice, slice]) -> None:
-        self.array, self.crop = array, crop
-        rows, cols = crop
-        self.shape = (array.shape[0], rows.stop - rows.start, cols.stop - cols.start,
-                      array.shape[3])
-        self.ndim, self.dtype = 4, np.dtype(np.float32)
-
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        return np.asarray(self[:], dtype)
-
-    def __getitem__(self, key) -> np.ndarray:
-        if isinstance(key, tuple):
-            raise TypeError("CropImages reads whole images: index with one light or a slice")
-        return np.asarray(self.array[(key,) + self.crop], np.float32)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,7 +11,8 @@ from PIL import Image
 
 import relume
 from relume.cli import EXIT_BAD_INPUT, main
-from relume.sweep import circle_directions, pad_to_even, render_sweep, write_gif, write_video
+from relume.sweep import (circle_directions, frames_at_once, pad_to_even, render_sweep,
+                          write_gif, write_video)
 from relume.synthetic import default_scene, dome_directions, render_field
 
 WIDTH, HEIGHT = 27, 19   # odd on purpose: frames must be padded to even sizes
@@ -78,6 +79,25 @@ def test_labels_mark_each_panel() -> None:
     changed = np.any(plain != labelled, axis=(0, 3))
     assert changed[:, :WIDTH].any() and changed[:, WIDTH:].any()
     assert not changed[-3:].any()   # the label sits in the top corner
+
+
+def test_frames_rendered_in_blocks_are_the_frames_rendered_one_by_one(capture: Path) -> None:
+    field = relume.load(capture)
+    models = {"linear": relume.relight.fit(field, "linear"),
+              "rbf": relume.relight.fit(field, "rbf")}
+    directions = circle_directions(35.0, 7)
+    one_by_one = render_sweep(models, directions)
+    for block in (2, 3, 7, 50):             # a remainder, one block, more than the frames
+        np.testing.assert_array_equal(render_sweep(models, directions, frames_at_once=block),
+                                      one_by_one)
+    with pytest.raises(ValueError, match="frames_at_once"):
+        render_sweep(models, directions, frames_at_once=0)
+
+
+def test_frames_at_once_fits_the_memory_budget() -> None:
+    frame = 4 * 2 * 100 * 200 * 3                     # two panels of float32 RGB
+    assert frames_at_once((100, 200, 3), 2, 10 * frame / 2**20) == 10
+    assert frames_at_once((100, 200, 3), 2, 0.5 * frame / 2**20) == 1    # at least one
 
 
 def test_pad_to_even() -> None:

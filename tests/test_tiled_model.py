@@ -100,6 +100,51 @@ def test_tiles_on_worker_processes_give_the_same_image(model_folder, monkeypatch
         np.testing.assert_array_equal(model.render(np.stack([QUERY, QUERY]))[1], serial)
 
 
+def test_a_sweep_in_blocks_reads_each_tile_once_per_block(model_folder,
+                                                         monkeypatch) -> None:
+    from relume import tiled_model
+    from relume.sweep import circle_directions, render_sweep
+
+    reads = []
+    read = tiled_model.read_tile_model
+
+    def counting_read(folder, tile, *args, **kwargs):
+        reads.append(tile.index)
+        return read(folder, tile, *args, **kwargs)
+
+    monkeypatch.setattr(tiled_model, "read_tile_model", counting_read)
+    monkeypatch.setattr(TiledSuperresModel, "tiles_cached", lambda self: 1)  # not all held
+    model = load_model(model_folder, executor=SerialExecutor())
+    directions = circle_directions(40.0, 8)
+    one_by_one = render_sweep({"superres": model}, directions)
+    assert len(reads) == 8 * 4                            # every tile for every frame
+    reads.clear()
+    in_blocks = render_sweep({"superres": model}, directions, frames_at_once=4)
+    assert sorted(reads) == sorted(2 * [0, 1, 2, 3])      # every tile once per block
+    np.testing.assert_array_equal(in_blocks, one_by_one)
+
+
+def test_an_openlime_export_of_a_tiled_model_is_that_of_the_dense_field_relit(
+        model_folder, dense, tmp_path: Path) -> None:
+    """``relume export MODEL`` renders the tiled model block by block; its planes are those
+    of the tiled dense field relit with ``linear`` (the same renderings within 1e-5)."""
+    from PIL import Image
+
+    from relume.export import export
+
+    settings = Config().with_overrides({"export.resolution": 6, "export.planes": 6})
+    tiled = export(load_model(model_folder, executor=SerialExecutor()), "openlime",
+                   tmp_path / "tiled", settings, viewer=False)
+    reference = export(relight.fit(dense, "linear"), "openlime", tmp_path / "dense", settings,
+                       viewer=False)
+    planes = sorted(p.name for p in tiled.path.glob("plane_*"))
+    assert planes == sorted(p.name for p in reference.path.glob("plane_*")) and planes
+    for name in planes:
+        a, b = (np.asarray(Image.open(folder / name), np.int16)
+                for folder in (tiled.path, reference.path))
+        assert a.shape == (64, 256, 3) and np.abs(a - b).mean() < 0.05, name
+
+
 def test_upsampling_a_tiled_model_gives_the_tiled_upsampling_bytes(model_folder, dense,
                                                                    tmp_path: Path) -> None:
     output = tmp_path / "from-model.zarr"
