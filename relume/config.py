@@ -333,6 +333,12 @@ class FlowConfig(Section):
         most of the error of "flow at the destination equals flow at the source"; 0: none).
     margin : pixels added around the highlights' bounding box where the flow is computed (24).
     min_box : smallest side (px) of that box, for the DIS pyramid (32).
+    boxes : where one flow is computed: ``"union"`` (one box around every highlight of the
+        edge's two maps, the paper's one flow per image pair) or ``"highlight"`` (our
+        addition: each cluster of highlights, those within ``2 margin`` of each other, in its
+        own box with its own range compression, and a cluster present in one map only
+        cross-faded in place; a spatial tile then computes what the whole image does for
+        every cluster inside its crop; docs/decisions.md, "spatial tiles").
     trust_check : measure on the capture where the flow interpolates its highlights better
         than a cross-fade and mix the two accordingly (our addition,
         :func:`relume.validation.highlight_flow_trust`); false: the flow everywhere (paper).
@@ -369,6 +375,7 @@ class FlowConfig(Section):
     inversion_iterations: int = setting(3, 0)
     margin: int = setting(24, 0)
     min_box: int = setting(32, 1)
+    boxes: str = setting("highlight", choices=("union", "highlight"))
     trust_check: bool = setting(True)
     trust_sigma: float = setting(8.0, 0.0)
     trust_sharpness: float = setting(4.0, 0.0, low_open=True)

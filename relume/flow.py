@@ -61,10 +61,19 @@ out over the subdivision levels instead of jumping to an invented position (a hi
 vanishes between two lights has been occluded, shadowed or left the object; no motion can be
 inferred from one image).
 
-Speed
+Boxes
 -----
-Highlight maps are mostly black, so all work is restricted to the bounding box of the
-nonzero pixels of both maps plus a margin; outside it the result is zero.
+Highlight maps are mostly black, so all work is restricted to boxes around the nonzero
+pixels plus a margin; outside them the result is zero. ``flow.boxes = "union"`` takes one box
+around every highlight of both maps: one flow per pair, as the paper computes it, but the
+range compression (its knee and top) and DIS's pyramid then depend on every highlight in the
+image, so a dim highlight is matched differently beside a bright one, and a spatial tile,
+which sees only the highlights of its crop, computes another flow than the whole image.
+``"highlight"`` (the default, our addition) clusters the highlight pixels of both maps (those
+within ``2 margin`` of each other, :func:`highlight_clusters`) and gives each cluster its own
+box, compression and flow, with the rule of empty maps applied per cluster: a cluster present
+in one map only is cross-faded in place. A cluster's result then depends only on the cluster,
+so a tile computes what the whole image does for every cluster inside its crop.
 """
 
 from __future__ import annotations
@@ -84,6 +93,7 @@ __all__ = [
     "warp",
     "interpolate_highlights",
     "support_box",
+    "highlight_clusters",
 ]
 
 
@@ -297,6 +307,14 @@ def support_box(mask: np.ndarray, margin: int = DEFAULTS.flow.margin,
     if rows.size == 0:
         return None
     cols = np.flatnonzero(mask.any(axis=0))
+    return _grown_box((rows[0], rows[-1]), (cols[0], cols[-1]), mask.shape[:2], margin,
+                      min_size)
+
+
+def _grown_box(rows: tuple[int, int], cols: tuple[int, int], shape: tuple[int, int],
+               margin: int, min_size: int) -> tuple[slice, slice]:
+    """The box of :func:`support_box` around the pixels ``rows[0]..rows[1]`` x
+    ``cols[0]..cols[1]`` (inclusive) of an image of ``shape``."""
 
     def grow(lo: int, hi: int, size: int) -> slice:
         lo, hi = lo - margin, hi + 1 + margin
@@ -308,7 +326,29 @@ def support_box(mask: np.ndarray, margin: int = DEFAULTS.flow.margin,
             lo, hi = lo - (hi - size), size
         return slice(max(lo, 0), min(hi, size))
 
-    return grow(rows[0], rows[-1], mask.shape[0]), grow(cols[0], cols[-1], mask.shape[1])
+    return grow(int(rows[0]), int(rows[1]), shape[0]), grow(int(cols[0]), int(cols[1]), shape[1])
+
+
+def highlight_clusters(on: np.ndarray, margin: int = DEFAULTS.flow.margin,
+                       min_size: int = DEFAULTS.flow.min_box):
+    """The clusters of highlight pixels ``on`` (H, W) bool for ``flow.boxes = "highlight"``:
+    pixels within ``2 margin`` of each other (8-connected after a square dilation by
+    ``margin``) form one. Yields ``(box, member)`` per cluster, in raster order of their
+    first pixel: the :func:`support_box` of its pixels and the (box-shaped) mask of the
+    cluster's dilated pixels in it, which leaves out any other cluster the box overlaps."""
+    from scipy import ndimage
+
+    size = 2 * int(margin) + 1
+    grown = cv2.dilate(on.astype(np.uint8), np.ones((size, size), np.uint8)) if margin else \
+        on.astype(np.uint8)
+    labels, _ = ndimage.label(grown, structure=np.ones((3, 3), bool))
+    for label, region in enumerate(ndimage.find_objects(labels), start=1):
+        inside = (labels[region] == label) & on[region]
+        rows, cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+        top, left = region[0].start, region[1].start
+        box = _grown_box((top + rows[0], top + rows[-1]), (left + cols[0], left + cols[-1]),
+                         on.shape, margin, min_size)
+        yield box, labels[box] == label
 
 
 def interpolate_highlights(h_i: np.ndarray, h_j: np.ndarray, params: FlowParameters | None = None,
@@ -318,7 +358,8 @@ def interpolate_highlights(h_i: np.ndarray, h_j: np.ndarray, params: FlowParamet
     Flow both ways between range-compressed grey copies, backward warp of the full-range maps
     to the intermediate position (:func:`destination_flow`), linear blend
     ``(1 - t) * warped H_i + t * warped H_j``. Work is restricted to the bounding box of the
-    nonzero pixels of both maps plus ``params.margin``.
+    nonzero pixels of both maps plus ``params.margin`` (``params.boxes = "union"``) or to one
+    such box per cluster of highlights (``"highlight"``; module docstring, "Boxes").
 
     Parameters
     ----------
@@ -333,7 +374,8 @@ def interpolate_highlights(h_i: np.ndarray, h_j: np.ndarray, params: FlowParamet
     -------
     float32 array of the shape of ``h_i``
         Zeros when both maps are zero; the in-place cross-fade ``(1 - t) H_i + t H_j`` when
-        exactly one is zero (see the module docstring).
+        exactly one is zero (with ``"highlight"`` boxes: where a cluster is in one map only;
+        see the module docstring).
     """
     params = params or FlowParameters()
     h_i = np.asarray(h_i, dtype=np.float32)
@@ -344,15 +386,31 @@ def interpolate_highlights(h_i: np.ndarray, h_j: np.ndarray, params: FlowParamet
     g_j = matching_image(h_j, params.channel)
     on_i, on_j = g_i > 0, g_j > 0
     out = np.zeros(h_i.shape, dtype=np.float32)
+    if params.boxes == "highlight":
+        for box, member in highlight_clusters(on_i | on_j, params.margin, params.min_box):
+            spread = member if h_i.ndim == 2 else member[..., None]
+            out[box] += _flowed_blend(np.where(spread, h_i[box], 0), np.where(spread, h_j[box], 0),
+                                      g_i[box] * member, g_j[box] * member, params, t)
+        return out
     box = support_box(on_i | on_j, params.margin, params.min_box)
     if box is None:
         return out
     if not on_i.any() or not on_j.any():
         return ((1.0 - t) * h_i + t * h_j).astype(np.float32)
-    c_i, c_j = compress_range(np.stack([g_i[box], g_j[box]]), params.compression,
+    out[box] = _flowed_blend(h_i[box], h_j[box], g_i[box], g_j[box], params, t)
+    return out
+
+
+def _flowed_blend(h_i: np.ndarray, h_j: np.ndarray, g_i: np.ndarray, g_j: np.ndarray,
+                  params: FlowParameters, t: float) -> np.ndarray:
+    """``(1 - t) H_i + t H_j`` warped to ``t`` by the flows between the range-compressed grey
+    copies ``g_i``, ``g_j`` (one box of :func:`interpolate_highlights`); cross-faded in place
+    when either has no highlight pixel."""
+    if not (g_i > 0).any() or not (g_j > 0).any():
+        return ((1.0 - t) * h_i + t * h_j).astype(np.float32)
+    c_i, c_j = compress_range(np.stack([g_i, g_j]), params.compression,
                               params.compression_log_percentile,
                               params.compression_clamp_percentile)
     d_ij = destination_flow(estimate_flow(c_i, c_j, params), t, params.inversion_iterations)
     d_ji = destination_flow(estimate_flow(c_j, c_i, params), 1.0 - t, params.inversion_iterations)
-    out[box] = (1.0 - t) * warp(h_i[box], d_ij) + t * warp(h_j[box], d_ji)
-    return out
+    return (1.0 - t) * warp(h_i, d_ij) + t * warp(h_j, d_ji)

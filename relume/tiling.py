@@ -28,8 +28,9 @@ The dense directions depend only on the light directions
 (:func:`relume.upsampling.dense_lights`), so every tile makes the same ones. The random
 draws of the patch searches are keyed by the position in the whole image
 (:mod:`relume.patches`), so a pixel draws the same numbers in any tile. What still differs
-from an untiled run is what a stage sees beyond the halo (the optical flow's pyramid, the
-level sets' distances, hole filling around a highlight larger than the halo): measured by
+from an untiled run is what a stage sees beyond the halo (the optical flow of a highlight
+cluster that reaches the crop's edge, or of every highlight with ``flow.boxes = "union"``; the
+level sets' distances; hole filling around a highlight larger than the halo): measured by
 ``benchmarks/scale.py`` (row ``tiled-vs-untiled-1mp``). The flow-trust and sharp-shadow
 trust maps and the mixer (``mixing.superres``) are measured per tile, on its own pixels.
 """

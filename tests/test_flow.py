@@ -144,3 +144,42 @@ def test_deterministic_and_box_restricted():
     outside = np.ones(first.shape[:2], bool)
     outside[box] = False
     assert not first[outside].any()
+
+
+HIGHLIGHT_BOXES = FlowParameters(boxes="highlight")
+UNION_BOX = FlowParameters(boxes="union")
+
+
+def test_one_cluster_in_its_own_box_is_the_union_box():
+    h_i, h_j = blob((96, 128), (40, 50)), blob((96, 128), (43, 57))
+    np.testing.assert_array_equal(interpolate_highlights(h_i, h_j, HIGHLIGHT_BOXES),
+                                  interpolate_highlights(h_i, h_j, UNION_BOX))
+
+
+def test_each_cluster_is_matched_on_its_own():
+    """flow.boxes = "highlight": a dim moving highlight keeps its motion beside a bright one
+    (its own range compression), and a highlight in one map only fades in place."""
+    shape = (96, 256)
+    dim_i, dim_j = blob(shape, (48, 40), peak=0.2), blob(shape, (48, 48), peak=0.2)
+    bright = blob(shape, (48, 200), peak=50.0, sigma=4.0)
+    h_k = interpolate_highlights(dim_i + bright, dim_j, HIGHLIGHT_BOXES)
+    left, right = np.s_[:, :128], np.s_[:, 128:]
+    np.testing.assert_array_equal(h_k[left], interpolate_highlights(dim_i, dim_j)[left])
+    peak = np.unravel_index(h_k[left].argmax(), (96, 128))
+    assert np.hypot(peak[0] - 48, peak[1] - 44) <= 1.0          # half way, one highlight
+    np.testing.assert_allclose(h_k[right], 0.5 * bright[right])  # in one map only: fades
+
+
+def test_a_cluster_gives_the_same_flow_in_a_crop_as_in_the_whole_image():
+    """What lets a spatial tile compute what the whole image does: the result of a cluster
+    depends only on the cluster, not on highlights elsewhere or where the image ends."""
+    shape = (128, 320)
+    h_i = blob(shape, (64, 60), peak=0.5) + blob(shape, (70, 250), peak=40.0, sigma=5.0)
+    h_j = blob(shape, (67, 66), peak=0.5) + blob(shape, (74, 258), peak=40.0, sigma=5.0)
+    crop = np.s_[10:120, 0:150]
+    whole = interpolate_highlights(h_i, h_j, HIGHLIGHT_BOXES)
+    cropped = interpolate_highlights(h_i[crop], h_j[crop], HIGHLIGHT_BOXES)
+    np.testing.assert_array_equal(cropped, whole[crop])
+    union = interpolate_highlights(h_i, h_j, UNION_BOX)   # one box: the crop changes it
+    assert not np.array_equal(interpolate_highlights(h_i[crop], h_j[crop], UNION_BOX),
+                              union[crop])
