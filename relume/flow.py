@@ -395,8 +395,6 @@ def interpolate_highlights(h_i: np.ndarray, h_j: np.ndarray, params: FlowParamet
     box = support_box(on_i | on_j, params.margin, params.min_box)
     if box is None:
         return out
-    if not on_i.any() or not on_j.any():
-        return ((1.0 - t) * h_i + t * h_j).astype(np.float32)
     out[box] = _flowed_blend(h_i[box], h_j[box], g_i[box], g_j[box], params, t)
     return out
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from relume.config import DEFAULTS
 from relume.field import StoredImages
-from relume.shfit import sh_extrapolate
+from relume.shfit import candidate_stacks, sh_candidates, sh_extrapolate
 from relume.sphere import DROP_BELOW, normalize
 
 __all__ = ["Reconstruction", "interpolate", "reconstruct"]
@@ -207,12 +207,17 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
                        slope_ridge=slope_ridge, spread_limit=spread_limit,
                        irls_tolerance=irls_tolerance)
     direction = normalize(np.asarray(direction, dtype=np.float64))
-    common = (direction, diffuse, sbar_measured, measured_directions, fit_options)
     need_lit, need_sh = sbar_k > 0, sbar_k < 1
+    reliable_lit, reliable_sh = np.all(sbar_c >= 1.0, axis=0), np.all(sbar_c <= 0.0, axis=0)
+    fits = (need_lit & ~reliable_lit).any() or (need_sh & ~reliable_sh).any()
+    if fits and isinstance(diffuse, StoredImages):  # the fit's candidates once for both states
+        cand = sh_candidates(direction, measured_directions, sh_neighbours)[1]
+        fit_options["stacks"] = candidate_stacks(diffuse, sbar_measured, cand)
+    common = (direction, diffuse, sbar_measured, measured_directions, fit_options)
     lit_part, done_lit, ext_lit, short_lit = _hypothesis(
-        True, need_lit, np.all(sbar_c >= 1.0, axis=0), interp, corners, w, sbar_c, *common)
+        True, need_lit, reliable_lit, interp, corners, w, sbar_c, *common)
     shadow_part, done_sh, ext_sh, short_sh = _hypothesis(
-        False, need_sh, np.all(sbar_c <= 0.0, axis=0), interp, corners, w, sbar_c, *common)
+        False, need_sh, reliable_sh, interp, corners, w, sbar_c, *common)
     fallback = short_lit | short_sh
     _fall_back(lit_part, need_lit & ~done_lit, shadow_part, done_sh, interp)
     _fall_back(shadow_part, need_sh & ~done_sh, lit_part, done_lit, interp)

@@ -263,7 +263,16 @@ def _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
                 values[q, c] = out[c]
 
 
-def _candidate_stacks(diffuse, sbar_measured, cand: np.ndarray):
+def sh_candidates(direction: np.ndarray, measured_directions: np.ndarray,
+                  sh_neighbours: int = _SYNTH.sh_neighbours) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate samples of :func:`sh_extrapolate` at ``direction``: the angles to and the
+    indices of the ``sh_neighbours`` nearest measured directions, nearest first."""
+    count = min(int(sh_neighbours), len(measured_directions))
+    angles, cand = nearest_directions(measured_directions, direction, count)
+    return angles[0], np.ascontiguousarray(cand[0], dtype=np.int64)
+
+
+def candidate_stacks(diffuse, sbar_measured, cand: np.ndarray):
     """The kernel's flat (n, P, C) samples, (n, P) states and the rows of the candidates in
     them: the arrays themselves, or for a stack read on demand
     (:class:`relume.field.StoredImages`) the candidates' images alone (the same numbers)."""
@@ -291,7 +300,7 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
                    huber_k: float = _SYNTH.huber_k, tukey_c: float = _SYNTH.tukey_c,
                    slope_ridge: float = _SYNTH.slope_ridge,
                    spread_limit: float = _SYNTH.spread_limit,
-                   irls_tolerance: float = _SYNTH.irls_tolerance
+                   irls_tolerance: float = _SYNTH.irls_tolerance, stacks: tuple | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Robust two-band SH extrapolation of one hypothesis at ``direction`` (paper 6.1 case 3).
 
@@ -340,6 +349,8 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
     spread_limit : standard deviation of the sample directions (per axis) below which the
         slope along that axis counts as unknown and the ridge applies (default 0.02).
     irls_tolerance : IRLS stops once no robust weight moves by more than this (default 1e-3).
+    stacks : :func:`candidate_stacks` of these candidates (:func:`sh_candidates`), when the
+        caller fits both hypotheses of one direction from a stored stack (gathered once).
 
     With fewer than ``min_samples`` (but at least one) selected samples only band 0 is fitted:
     the prior-weighted mean of the samples.
@@ -361,9 +372,7 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
     ok = np.zeros(len(pixels), dtype=np.int8)
     if len(pixels) == 0:
         return values.astype(np.float32), ok
-    angles, cand = nearest_directions(measured_directions, direction, min(int(sh_neighbours), n))
-    cand = np.ascontiguousarray(cand[0], dtype=np.int64)
-    angles = angles[0]
+    angles, cand = sh_candidates(direction, measured_directions, sh_neighbours)
     if bandwidth is None:
         proximity = np.ones(len(cand))
     else:
@@ -371,12 +380,12 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
         proximity = np.exp(-(angles / scale) ** 2)
     basis = np.ascontiguousarray(real_sh(measured_directions[cand], 2))
     basis_k = np.ascontiguousarray(real_sh(direction, 2)[0])
-    samples, states, rows = _candidate_stacks(diffuse, sbar_measured, cand)
+    samples, states, rows = stacks or candidate_stacks(diffuse, sbar_measured, cand)
     kernel = _sh_fit_kernel if may_launch_parallel_kernels() else _sh_fit_kernel_serial
     kernel(pixels, rows, basis, basis_k, proximity, samples, states, bool(lit_state),
-           float(min_weight),
-           int(min_samples), int(irls_iterations), _ROBUST[robust], _luminance_weights(c),
-           float(max_gain), (float(huber_k), float(tukey_c), float(slope_ridge),
-                             float(spread_limit), float(irls_tolerance)), values, ok)
+           float(min_weight), int(min_samples), int(irls_iterations), _ROBUST[robust],
+           _luminance_weights(c), float(max_gain),
+           (float(huber_k), float(tukey_c), float(slope_ridge), float(spread_limit),
+            float(irls_tolerance)), values, ok)
     return values.astype(np.float32), ok
 
