@@ -42,7 +42,10 @@ up-wind scheme; time stepping is explicit Euler. Implementation choices, each me
   24 % of the time) the re-quantised blend after 300 steps differs from the one after 2000 in
   no pixel, after 100 steps in at most 0.09 % of the pixels where the maps differ, and the
   level sets take 40 % less time. 300 steps move a front by 75-150 px.
-* Only the bounding box of the differing pixels, plus the smoothing support, is evolved.
+* Only the bounding box of the differing pixels, plus the smoothing support, is evolved,
+  and within it only the pixels where the smoothed maps differ are visited (elsewhere
+  both time derivatives are zero for ever): the same numbers as a sweep of the whole box,
+  4x faster on the 1 MP analytic capture's edges (docs/decisions.md, "level-set time step").
 * Pixels where the two input maps agree keep their common value (``keep_agreement``), so the
   blended shadow lies between the intersection and the union of the two shadows, as a moving
   convex shadow does. On the analytic discs and ellipses of the tests this changes no pixel;
@@ -122,62 +125,87 @@ class BlendInfo:
 # The evolution (numba)
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
-def _gradient_norm(a, r, c):  # pragma: no cover - numba
-    """``|grad a|`` at ``(r, c)`` by central differences, replicated border (Neumann)."""
-    h, w = a.shape
-    gx = 0.5 * (a[r, min(c + 1, w - 1)] - a[r, max(c - 1, 0)])
-    gy = 0.5 * (a[min(r + 1, h - 1), c] - a[max(r - 1, 0), c])
-    return np.sqrt(gx * gx + gy * gy)
+@njit(cache=True, nogil=True)
+def _moving_pixels(u, v):  # pragma: no cover - numba
+    """The pixels where ``u != v``, in raster order: (m, 5) int32 flat indices of each pixel
+    and of its right, left, lower and upper neighbours (clamped at the border: the replicated
+    border of the central differences)."""
+    h, w = u.shape
+    count = 0
+    for r in range(h):
+        for c in range(w):
+            if u[r, c] != v[r, c]:
+                count += 1
+    where = np.empty((count, 5), np.int32)
+    k = 0
+    for r in range(h):
+        for c in range(w):
+            if u[r, c] != v[r, c]:
+                where[k, 0] = r * w + c
+                where[k, 1] = r * w + min(c + 1, w - 1)
+                where[k, 2] = r * w + max(c - 1, 0)
+                where[k, 3] = min(r + 1, h - 1) * w + c
+                where[k, 4] = max(r - 1, 0) * w + c
+                k += 1
+    return where
 
 
 @njit(cache=True, nogil=True)
 def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease):  # pragma: no cover
     """Explicit Euler steps of ``u_t = |grad u| (v - u)``, ``v_t = |grad v| (u - v)`` (central
-    differences) until ``mean |u - v|`` over ``active`` pixels is below ``tolerance`` or stops
-    decreasing. Both images are updated from the same old values (symmetric). Returns the
-    evolved ``u``, ``v``, the number of steps and the per-step history of ``mean |u - v|``
-    (entry 0 = initial)."""
+    differences, replicated border) until ``mean |u - v|`` over ``active`` pixels is below
+    ``tolerance`` or stops decreasing. Both images are updated from the same old values
+    (symmetric). Returns the evolved ``u``, ``v``, the number of steps and the per-step history
+    of ``mean |u - v|`` (entry 0 = initial).
+
+    Only the pixels where ``u != v`` at the start are visited (:func:`_moving_pixels`): where
+    the two images agree both time derivatives are zero, so such a pixel never changes and
+    adds exactly 0 to the sum. The numbers are those of a sweep over the whole window, in
+    raster order, at a quarter of its cost where the maps differ along thin bands."""
     h, w = u.shape
     n_active = 0
-    for r in range(h):
-        for c in range(w):
-            if active[r, c]:
-                n_active += 1
-    history = np.zeros(max_iterations + 1, dtype=np.float64)
     total = 0.0
     for r in range(h):
         for c in range(w):
             if active[r, c]:
+                n_active += 1
                 total += abs(u[r, c] - v[r, c])
+    history = np.zeros(max_iterations + 1, dtype=np.float64)
     history[0] = total / max(n_active, 1)
     if history[0] < tolerance:
         return u, v, 0, history[:1]
-    u_new = u.copy()
-    v_new = v.copy()
+    where = _moving_pixels(u, v)
+    counted = active.ravel()
+    uf, vf = u.ravel(), v.ravel()
+    u_next, v_next = uf.copy(), vf.copy()
     steps = 0
     for it in range(max_iterations):
         total = 0.0
-        for r in range(h):
-            for c in range(w):
-                d = v[r, c] - u[r, c]
-                if d != 0.0:
-                    u_new[r, c] = u[r, c] + dt * _gradient_norm(u, r, c) * d
-                    v_new[r, c] = v[r, c] - dt * _gradient_norm(v, r, c) * d
-                else:
-                    u_new[r, c] = u[r, c]
-                    v_new[r, c] = v[r, c]
-                if active[r, c]:
-                    total += abs(u_new[r, c] - v_new[r, c])
-        u, u_new = u_new, u
-        v, v_new = v_new, v
+        for k in range(where.shape[0]):
+            p, right, left, below, above = where[k, 0], where[k, 1], where[k, 2], where[k, 3], \
+                where[k, 4]
+            d = vf[p] - uf[p]
+            if d != 0.0:
+                gx = 0.5 * (uf[right] - uf[left])
+                gy = 0.5 * (uf[below] - uf[above])
+                u_next[p] = uf[p] + dt * np.sqrt(gx * gx + gy * gy) * d
+                gx = 0.5 * (vf[right] - vf[left])
+                gy = 0.5 * (vf[below] - vf[above])
+                v_next[p] = vf[p] - dt * np.sqrt(gx * gx + gy * gy) * d
+            else:
+                u_next[p] = uf[p]
+                v_next[p] = vf[p]
+            if counted[p]:
+                total += abs(u_next[p] - v_next[p])
+        uf, u_next = u_next, uf
+        vf, v_next = v_next, vf
         steps = it + 1
         history[steps] = total / max(n_active, 1)
         if history[steps] < tolerance:
             break
         if history[steps] > history[steps - 1] * (1.0 - min_decrease):
             break
-    return u, v, steps, history[:steps + 1]
+    return uf.reshape(h, w), vf.reshape(h, w), steps, history[:steps + 1]
 
 
 def max_gradient(a: np.ndarray) -> float:
@@ -227,6 +255,8 @@ def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = _BLEND.dt,
     """
     u = np.ascontiguousarray(u0, dtype=np.float32).copy()
     v = np.ascontiguousarray(v0, dtype=np.float32).copy()
+    if u.size >= 2 ** 31:
+        raise ValueError(f"a level-set window of {u.shape} pixels is too large (< 2**31)")
     if active is None:
         active = u != v
     dt = stable_dt(u, v, dt)
