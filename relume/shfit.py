@@ -5,7 +5,14 @@ Where the corners of a target's triangle do not all reliably see a pixel in the 
 (lit or shadowed), the hypothesis is extrapolated from the nearby measured samples observed in
 that state: weighted least squares of the 4 two-band SH coefficients, then IRLS with Huber or
 Tukey weights (:func:`sh_extrapolate`). The per-pixel work is a numba kernel over the pixels
-that need it, chunks of pixels in parallel.
+that need it, chunks of pixels in parallel. Within a chunk the pixels with enough samples for
+the two-band fit are fitted 64 side by side: every step of the IRLS (normal equations, the
+4x4 solves, residuals, weighted medians, robust weights) is a loop across these lanes, which
+the compiler turns into SIMD instructions, with a lane that has stopped masked out. That is
+2x faster than one pixel after another (``benchmarks/kernel_speed.py``); the 4x4 systems,
+symmetric positive definite by construction, are solved without pivoting and the weighted
+median is found by counting rather than sorting, so the values agree with the per-pixel
+algorithm to about 1e-8 relative, not bit for bit.
 """
 
 from __future__ import annotations
@@ -26,179 +33,324 @@ _ROBUST = {"huber": 0, "tukey": 1, "none": 2}
 _SYNTH = DEFAULTS.synthesis
 
 
-@njit(cache=True)
-def _solve4(a, b, out, m, r):  # pragma: no cover - numba
-    """Solve the symmetric 4x4 system ``a x = b`` (b: (4, C)) by Gaussian elimination with
-    partial pivoting, into ``out``; False if a pivot is (relatively) tiny. ``m`` (4, 4) and
-    ``r`` (4, C) are scratch buffers (no allocation in the per-pixel loop)."""
-    m[:, :] = a
-    r[:, :] = b
-    n, c = r.shape
-    scale = 0.0
-    for i in range(n):
-        scale = max(scale, abs(m[i, i]))
-    if scale <= 0.0:
-        return False
-    for col in range(n):
-        piv = col
-        for row in range(col + 1, n):
-            if abs(m[row, col]) > abs(m[piv, col]):
-                piv = row
-        if abs(m[piv, col]) <= 1e-12 * scale:
-            return False
-        if piv != col:
-            for j in range(n):
-                m[col, j], m[piv, j] = m[piv, j], m[col, j]
-            for j in range(c):
-                r[col, j], r[piv, j] = r[piv, j], r[col, j]
-        for row in range(col + 1, n):
-            f = m[row, col] / m[col, col]
-            for j in range(col, n):
-                m[row, j] -= f * m[col, j]
-            for j in range(c):
-                r[row, j] -= f * r[col, j]
-    for col in range(n - 1, -1, -1):
-        for j in range(c):
-            s = r[col, j]
-            for k in range(col + 1, n):
-                s -= m[col, k] * out[k, j]
-            out[col, j] = s / m[col, col]
-    return True
+_CHUNK = 512  # pixels per parallel work item of the SH fit
+#: pixels fitted side by side: the inner loops of the IRLS run across them, so the compiler
+#: vectorises them (it does not for a loop of constant length this short, which it unrolls)
+_LANES = 64
+#: ``(Y_0 / Y_1)^2`` of the real SH: a slope coefficient's variance in direction units.
+_SLOPE_UNITS = (0.28209479 / 0.48860251) ** 2
 
 
-@njit(cache=True)
-def _weighted_median(x, weights, n, order):  # pragma: no cover - numba
-    """Weighted median of ``x[:n]`` (insertion sort of indices into ``order``; n ~ 20)."""
-    total = 0.0
-    for i in range(n):
-        total += weights[i]
-        j = i - 1
-        while j >= 0 and x[order[j]] > x[i]:
-            order[j + 1] = order[j]
-            j -= 1
-        order[j + 1] = i
-    acc = 0.0
-    for i in range(n):
-        acc += weights[order[i]]
-        if acc >= 0.5 * total:
-            return x[order[i]]
-    return x[order[n - 1]]
-
-
-@njit(cache=True)
-def _fit_pixel(p, cand, basis, basis_k, proximity, diffuse, sbar, lit_state, min_weight,
-               min_samples, iterations, robust, lum, max_gain, tuning, out, yy, vv, prior, rw,
-               resid, order, a, b, coef, top, work_a, work_b):  # pragma: no cover - numba
-    """The fit of one pixel ``p`` (see :func:`_sh_fit_kernel`); returns the code, writes
-    ``out`` (C,). ``tuning`` is ``(huber_k, tukey_c, slope_ridge, spread_limit,
-    irls_tolerance)``; the arguments after it are scratch buffers."""
-    huber_k, tukey_c, slope_ridge, spread_limit, irls_tolerance = tuning
-    n_cand = cand.shape[0]
+@njit(cache=True, nogil=True)
+def _count_and_band0(q, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight,
+                     min_samples, values, ok):  # pragma: no cover - numba
+    """How many candidates see pixel ``pixels[q]`` in the wanted state; with fewer than
+    ``min_samples`` (but some) its band-0 fit, the prior-weighted mean, is written (code 1)
+    and with none code 0."""
+    p = pixels[q]
     channels = diffuse.shape[2]
     count = 0
-    for j in range(n_cand):             # select and gather the samples seen in the state
+    total = 0.0
+    for j in range(cand.shape[0]):
         s = sbar[cand[j], p]
         w = s if lit_state else 1.0 - s
         if w > min_weight:
-            for u in range(4):
-                yy[count, u] = basis[j, u]
-            for c in range(channels):
-                vv[count, c] = diffuse[cand[j], p, c]
-            prior[count] = w * proximity[j]
-            rw[count] = 1.0
             count += 1
+            total += w * proximity[j]
     if count == 0:
-        return 0
-    if count < min_samples:             # too few for 4 coefficients: band 0 only (a constant)
-        total = 0.0
-        for i in range(count):
-            total += prior[i]
+        ok[q] = 0
+    elif count < min_samples:
         for c in range(channels):
             v = 0.0
-            for i in range(count):
-                v += prior[i] * vv[i, c]
-            out[c] = max(v / total, 0.0)
-        return 1
-    mean_lum = 0.0
-    for c in range(channels):
-        top[c] = 0.0
-    for i in range(count):
-        v = 0.0
-        for c in range(channels):
-            top[c] = max(top[c], vv[i, c])
-            v += lum[c] * vv[i, c]
-        mean_lum += abs(v)
-    floor = 1e-3 * mean_lum / count + 1e-9      # robust scale floor: exact data has MAD 0
-    solved = False
-    for it in range(iterations + 1):
-        a[:, :] = 0.0
-        b[:, :] = 0.0
-        effective = 0
-        for i in range(count):
-            w = prior[i] * rw[i]
-            if w <= 0.0:
-                continue
-            effective += 1
-            for u in range(4):
-                yu = yy[i, u] * w
-                for v in range(4):
-                    a[u, v] += yu * yy[i, v]
+            for j in range(cand.shape[0]):
+                s = sbar[cand[j], p]
+                w = s if lit_state else 1.0 - s
+                if w > min_weight:
+                    v += w * proximity[j] * diffuse[cand[j], p, c]
+            values[q, c] = max(v / total, 0.0)
+        ok[q] = 1
+    return count
+
+
+@njit(cache=True, nogil=True)
+def _gather(group, n, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight, prior,
+            selected, samples, count):  # pragma: no cover - numba
+    """Lane ``l < n`` gets pixel ``pixels[group[l]]``: each candidate's prior weight (0 unless
+    it sees the pixel in the wanted state), whether it is selected, and its sample (0 unless
+    selected); the lanes from ``n`` on have no samples."""
+    channels = diffuse.shape[2]
+    prior[:] = 0.0
+    selected[:] = False
+    samples[:] = 0.0
+    count[:] = 0
+    for lane in range(n):
+        p = pixels[group[lane]]
+        for j in range(cand.shape[0]):
+            s = sbar[cand[j], p]
+            w = s if lit_state else 1.0 - s
+            if w > min_weight:
+                prior[j, lane] = w * proximity[j]
+                selected[j, lane] = True
                 for c in range(channels):
-                    b[u, c] += yu * vv[i, c]
-        if effective < 4:
-            break
-        # ridge on the band-1 (slope) coefficients only: a well-spread sample set barely
-        # feels it, but a degenerate one (a single ring of lights: z constant) no longer
-        # extrapolates a wild slope across elevations; it falls back to the ring's level
-        # (applied per slope axis in proportion to how degenerate the samples are along it:
-        # their weighted variance in that coordinate against spread_limit ** 2; zero for any
-        # set that spreads, so exact SH data is still reproduced exactly)
-        a00 = a[0, 0] + 1e-30
-        for u in range(1, 4):
-            centred = a[u, u] - a[0, u] * a[0, u] / a00
-            variance = centred / a00 * (0.28209479 / 0.48860251) ** 2   # in direction units
-            degenerate = max(0.0, 1.0 - variance / (spread_limit * spread_limit))
-            a[u, u] += slope_ridge * a00 * degenerate + 1e-9 * a00
-        a[0, 0] += 1e-9 * a00
-        if not _solve4(a, b, coef, work_a, work_b):
-            break
-        solved = True
-        if it == iterations or robust == 2:
-            break
-        for i in range(count):          # luminance residuals -> weights shared by channels
-            r = 0.0
-            for c in range(channels):
-                pred = 0.0
-                for u in range(4):
-                    pred += yy[i, u] * coef[u, c]
-                r += lum[c] * (vv[i, c] - pred)
-            resid[i] = abs(r)
-        sigma = max(1.4826 * _weighted_median(resid, prior, count, order), floor)
-        tukey = robust == 1 and it > 0  # Tukey after one Huber step (it needs a good start)
-        change = 0.0
-        for i in range(count):
-            r = resid[i]
-            if tukey:
-                t = r / (tukey_c * sigma)
-                new = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
-            else:
-                lim = huber_k * sigma
-                new = 1.0 if r <= lim else lim / r
-            change = max(change, abs(new - rw[i]))
-            rw[i] = new
-        if it > 0 and change < irls_tolerance:
-            break                       # the weights (hence the next solve) no longer move
-    if not solved:
-        return 0
-    for c in range(channels):
-        v = 0.0
+                    samples[j, c, lane] = diffuse[cand[j], p, c]
+                count[lane] += 1
+
+
+@njit(cache=True, nogil=True)
+def _normal_equations(basis, prior, robust_weight, samples, weight, part, a, b,
+                      effective):  # pragma: no cover - numba
+    """Per lane ``a = Y^T W Y`` (its upper triangle) and ``b = Y^T W V``, ``W`` the prior
+    times the robust weights; ``effective`` counts the samples of positive weight."""
+    n_cand, channels, lanes = samples.shape
+    a[:] = 0.0
+    b[:] = 0.0
+    effective[:] = 0
+    for j in range(n_cand):
+        for lane in range(lanes):
+            weight[lane] = prior[j, lane] * robust_weight[j, lane]
+            effective[lane] += weight[lane] > 0.0
         for u in range(4):
-            v += basis_k[u] * coef[u, c]
-        out[c] = min(max(v, 0.0), max_gain * top[c])
-    return 2
+            for lane in range(lanes):
+                part[lane] = basis[j, u] * weight[lane]
+            for v in range(u, 4):
+                for lane in range(lanes):
+                    a[u, v, lane] += part[lane] * basis[j, v]
+            for c in range(channels):
+                for lane in range(lanes):
+                    b[u, c, lane] += part[lane] * samples[j, c, lane]
 
 
-_CHUNK = 512  # pixels per parallel work item of the SH fit
+@njit(cache=True, nogil=True)
+def _slope_ridge(a, slope_ridge, spread_limit):  # pragma: no cover - numba
+    """The ridge on the band-1 (slope) coefficients, per lane.
+
+    A well-spread sample set barely feels it, but a degenerate one (a single ring of lights:
+    z constant) no longer extrapolates a wild slope across elevations; it falls back to the
+    ring's level. It applies per slope axis in proportion to how degenerate the samples are
+    along it: their weighted variance in that coordinate against ``spread_limit ** 2``; zero
+    for any set that spreads, so exact SH data is still reproduced exactly."""
+    lanes = a.shape[2]
+    for lane in range(lanes):
+        a00 = a[0, 0, lane] + 1e-30
+        for u in range(1, 4):
+            centred = a[u, u, lane] - a[0, u, lane] * a[0, u, lane] / a00
+            variance = centred / a00 * _SLOPE_UNITS        # in direction units
+            degenerate = max(0.0, 1.0 - variance / (spread_limit * spread_limit))
+            a[u, u, lane] += slope_ridge * a00 * degenerate + 1e-9 * a00
+        a[0, 0, lane] += 1e-9 * a00
+
+
+@njit(cache=True, nogil=True)
+def _solve_lanes(a, b, m, r, scale, factor, out, good):  # pragma: no cover - numba
+    """Solve the symmetric positive definite 4x4 systems ``a x = b`` of all lanes (the upper
+    triangle of ``a``) by Gaussian elimination without pivoting, which is stable for them,
+    into ``out``; ``good`` is False where a pivot is not above 1e-12 of the largest diagonal
+    entry. ``m``, ``r``, ``scale`` and ``factor`` are scratch."""
+    channels, lanes = b.shape[1], b.shape[2]
+    m[:] = a
+    r[:] = b
+    scale[:] = 0.0
+    for u in range(4):
+        for lane in range(lanes):
+            scale[lane] = max(scale[lane], abs(m[u, u, lane]))
+    for lane in range(lanes):
+        good[lane] = scale[lane] > 0.0
+    for col in range(4):
+        for lane in range(lanes):
+            if not m[col, col, lane] > 1e-12 * scale[lane]:
+                good[lane] = False
+                m[col, col, lane] = 1.0
+        for row in range(col + 1, 4):
+            for lane in range(lanes):
+                factor[lane] = m[col, row, lane] / m[col, col, lane]
+            for k in range(row, 4):
+                for lane in range(lanes):
+                    m[row, k, lane] -= factor[lane] * m[col, k, lane]
+            for c in range(channels):
+                for lane in range(lanes):
+                    r[row, c, lane] -= factor[lane] * r[col, c, lane]
+    for col in range(3, -1, -1):
+        for c in range(channels):
+            for lane in range(lanes):
+                out[col, c, lane] = r[col, c, lane]
+            for k in range(col + 1, 4):
+                for lane in range(lanes):
+                    out[col, c, lane] -= m[col, k, lane] * out[k, c, lane]
+            for lane in range(lanes):
+                out[col, c, lane] /= m[col, col, lane]
+
+
+@njit(cache=True, nogil=True)
+def _residuals(basis, samples, coef, lum, residual, resid):  # pragma: no cover - numba
+    """``|lum . (v_j - Y_j coef)|`` of every candidate ``j`` and lane, into ``resid``."""
+    n_cand, channels, lanes = samples.shape
+    for j in range(n_cand):
+        resid[j, :] = 0.0
+        for c in range(channels):
+            for lane in range(lanes):
+                residual[lane] = samples[j, c, lane]
+            for u in range(4):
+                for lane in range(lanes):
+                    residual[lane] -= basis[j, u] * coef[u, c, lane]
+            for lane in range(lanes):
+                resid[j, lane] += lum[c] * residual[lane]
+        for lane in range(lanes):
+            resid[j, lane] = abs(resid[j, lane])
+
+
+@njit(cache=True, nogil=True)
+def _weighted_medians(x, weights, selected, total, below, out):  # pragma: no cover - numba
+    """Per lane the weighted median of the selected ``x``: the smallest ``x_i`` for which the
+    weight of the values up to it (ties in candidate order) reaches half the total. Counting
+    instead of sorting runs across the lanes."""
+    n, lanes = x.shape
+    total[:] = 0.0
+    for j in range(n):
+        for lane in range(lanes):
+            total[lane] += weights[j, lane]
+    out[:] = np.inf
+    for i in range(n):
+        for lane in range(lanes):
+            below[lane] = weights[i, lane]
+        for j in range(i):
+            for lane in range(lanes):
+                below[lane] += weights[j, lane] if x[j, lane] <= x[i, lane] else 0.0
+        for j in range(i + 1, n):
+            for lane in range(lanes):
+                below[lane] += weights[j, lane] if x[j, lane] < x[i, lane] else 0.0
+        for lane in range(lanes):
+            if selected[i, lane] and below[lane] >= 0.5 * total[lane] and x[i, lane] < out[lane]:
+                out[lane] = x[i, lane]
+
+
+@njit(cache=True, nogil=True)
+def _robust_weights(resid, selected, sigma, tukey, huber_k, tukey_c, robust_weight,
+                    change):  # pragma: no cover - numba
+    """Huber (or, with ``tukey``, Tukey biweight) weights of the residuals at the scale
+    ``sigma`` of each lane, into ``robust_weight``; ``change`` the largest move of a selected
+    sample's weight per lane."""
+    n_cand, lanes = resid.shape
+    change[:] = 0.0
+    for j in range(n_cand):
+        for lane in range(lanes):
+            r = resid[j, lane]
+            if tukey:
+                t = r / (tukey_c * sigma[lane])
+                keep = 1.0 - t * t
+                new = keep * keep if t < 1.0 else 0.0
+            else:
+                limit = huber_k * sigma[lane]
+                new = 1.0 if r <= limit else limit / r
+            moved = abs(new - robust_weight[j, lane]) if selected[j, lane] else 0.0
+            change[lane] = max(change[lane], moved)
+            robust_weight[j, lane] = new
+
+
+@njit(cache=True, nogil=True)
+def _scratch(n_cand, channels, lanes):  # pragma: no cover - numba
+    """The buffers of :func:`_fit_group` for one chunk (nothing is allocated per group)."""
+    return (np.zeros((n_cand, lanes)), np.zeros((n_cand, lanes), np.bool_),
+            np.zeros((n_cand, channels, lanes)), np.zeros(lanes, np.int64),
+            np.ones((n_cand, lanes)), np.zeros((4, 4, lanes)), np.zeros((4, channels, lanes)),
+            np.zeros((4, channels, lanes)), np.zeros((4, channels, lanes)),
+            np.zeros((4, 4, lanes)), np.zeros((4, channels, lanes)), np.zeros(lanes, np.bool_),
+            np.zeros(lanes, np.int64), np.zeros((n_cand, lanes)), np.zeros((channels, lanes)),
+            (np.zeros(lanes), np.zeros(lanes), np.zeros(lanes), np.zeros(lanes), np.zeros(lanes),
+             np.zeros(lanes), np.zeros(lanes), np.zeros(lanes)),
+            np.zeros(lanes, np.bool_), np.zeros(lanes, np.bool_))
+
+
+@njit(cache=True, nogil=True)
+def _fit_group(group, n, pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
+               min_weight, iterations, robust, lum, max_gain, tuning, values, ok,
+               scratch):  # pragma: no cover - numba
+    """The two-band fits of the ``n`` pixels ``pixels[group[:n]]`` (each with at least
+    ``min_samples`` selected samples), side by side in lanes: the algorithm of
+    :func:`_sh_fit_kernel` per lane. A lane that stops (its weights converged, its system
+    singular, fewer than 4 samples of positive weight) keeps its last solution while the
+    others go on."""
+    (prior, selected, samples, count, robust_weight, a, b, coef, trial, m, r, good,
+     effective, resid, top, per_lane, fitting, solved) = scratch
+    floor, scale, factor, weight, part, median, sigma, change = per_lane
+    huber_k, tukey_c, slope_ridge, spread_limit, irls_tolerance = tuning
+    n_cand, channels, lanes = samples.shape
+    _gather(group, n, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight, prior,
+            selected, samples, count)
+    top[:] = 0.0
+    floor[:] = 0.0
+    for j in range(n_cand):
+        for lane in range(lanes):
+            v = 0.0
+            for c in range(channels):
+                top[c, lane] = max(top[c, lane], samples[j, c, lane])
+                v += lum[c] * samples[j, c, lane]
+            floor[lane] += abs(v)     # unselected samples are 0
+    for lane in range(lanes):      # the robust scale's floor: exact data has MAD 0
+        floor[lane] = 1e-3 * floor[lane] / max(count[lane], 1) + 1e-9
+        fitting[lane] = lane < n
+        solved[lane] = False
+    robust_weight[:] = 1.0
+    for it in range(iterations + 1):
+        _normal_equations(basis, prior, robust_weight, samples, weight, part, a, b, effective)
+        _slope_ridge(a, slope_ridge, spread_limit)
+        _solve_lanes(a, b, m, r, scale, factor, trial, good)
+        going = False
+        for lane in range(lanes):
+            if fitting[lane]:
+                if effective[lane] < 4 or not good[lane]:
+                    fitting[lane] = False
+                    continue
+                for u in range(4):
+                    for c in range(channels):
+                        coef[u, c, lane] = trial[u, c, lane]
+                solved[lane] = True
+                going = True
+        if not going or it == iterations or robust == 2:
+            break
+        _residuals(basis, samples, coef, lum, part, resid)
+        _weighted_medians(resid, prior, selected, weight, part, median)
+        for lane in range(lanes):
+            sigma[lane] = max(1.4826 * median[lane], floor[lane])
+        # Tukey after one Huber step (it needs a good start)
+        _robust_weights(resid, selected, sigma, robust == 1 and it > 0, huber_k, tukey_c,
+                        robust_weight, change)
+        for lane in range(lanes):
+            if it > 0 and change[lane] < irls_tolerance:
+                fitting[lane] = False     # the weights (hence the next solve) no longer move
+    for lane in range(n):
+        q = group[lane]
+        if not solved[lane]:
+            ok[q] = 0
+            continue
+        ok[q] = 2
+        for c in range(channels):
+            v = 0.0
+            for u in range(4):
+                v += basis_k[u] * coef[u, c, lane]
+            values[q, c] = min(max(v, 0.0), max_gain * top[c, lane])
+
+
+@njit(cache=True, nogil=True)
+def _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
+                  min_weight, min_samples, iterations, robust, lum, max_gain, tuning, values,
+                  ok):  # pragma: no cover - numba
+    """Pixels ``chunk * _CHUNK`` to ``(chunk + 1) * _CHUNK`` of :func:`_sh_fit_kernel`: the
+    band-0 and empty ones one by one, then the two-band fits in groups of ``_LANES``."""
+    start, stop = chunk * _CHUNK, min((chunk + 1) * _CHUNK, pixels.shape[0])
+    todo = np.empty(stop - start, np.int64)
+    n_todo = 0
+    for q in range(start, stop):
+        if _count_and_band0(q, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight,
+                            min_samples, values, ok) >= min_samples:
+            todo[n_todo] = q
+            n_todo += 1
+    if n_todo == 0:
+        return
+    scratch = _scratch(cand.shape[0], diffuse.shape[2], min(_LANES, n_todo))
+    for g in range(0, n_todo, _LANES):
+        _fit_group(todo[g:], min(_LANES, n_todo - g), pixels, cand, basis, basis_k, proximity,
+                   diffuse, sbar, lit_state, min_weight, iterations, robust, lum, max_gain,
+                   tuning, values, ok, scratch)
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -229,38 +381,6 @@ def _sh_fit_kernel_serial(pixels, cand, basis, basis_k, proximity, diffuse, sbar
         _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
                       min_weight, min_samples, iterations, robust, lum, max_gain, tuning, values,
                       ok)
-
-
-@njit(cache=True, nogil=True)
-def _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
-                  min_weight, min_samples, iterations, robust, lum, max_gain, tuning, values,
-                  ok):  # pragma: no cover - numba
-    """Pixels ``chunk * _CHUNK`` to ``(chunk + 1) * _CHUNK`` of :func:`_sh_fit_kernel`, with
-    their own scratch buffers."""
-    n_cand = cand.shape[0]
-    channels = diffuse.shape[2]
-    yy = np.empty((n_cand, 4))
-    vv = np.empty((n_cand, channels))
-    prior = np.empty(n_cand)
-    rw = np.empty(n_cand)
-    resid = np.empty(n_cand)
-    order = np.empty(n_cand, np.int64)
-    a = np.empty((4, 4))
-    b = np.empty((4, channels))
-    coef = np.zeros((4, channels))
-    top = np.empty(channels)
-    out = np.zeros(channels)
-    work_a = np.empty((4, 4))
-    work_b = np.empty((4, channels))
-    for q in range(chunk * _CHUNK, min((chunk + 1) * _CHUNK, pixels.shape[0])):
-        code = _fit_pixel(pixels[q], cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
-                          min_weight, min_samples, iterations, robust, lum, max_gain, tuning,
-                          out, yy, vv, prior, rw, resid, order, a, b, coef, top, work_a,
-                          work_b)
-        ok[q] = code
-        if code > 0:
-            for c in range(channels):
-                values[q, c] = out[c]
 
 
 def sh_candidates(direction: np.ndarray, measured_directions: np.ndarray,
