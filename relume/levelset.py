@@ -44,8 +44,9 @@ up-wind scheme; time stepping is explicit Euler. Implementation choices, each me
   level sets take 40 % less time. 300 steps move a front by 75-150 px.
 * Only the bounding box of the differing pixels, plus the smoothing support, is evolved,
   and within it only the pixels where the smoothed maps differ are visited (elsewhere
-  both time derivatives are zero for ever): the same numbers as a sweep of the whole box,
-  4x faster on the 1 MP analytic capture's edges (docs/decisions.md, "level-set time step").
+  both time derivatives are zero for ever): the same numbers as a sweep of the whole box, in
+  two thirds of the time on a 512x512 crop of the 1 MP analytic capture (166 edges, 48 -> 31
+  s; 18 % of the box differs) and of ``benchmarks/kernel_speed.py``'s 48-shadow row.
 * Pixels where the two input maps agree keep their common value (``keep_agreement``), so the
   blended shadow lies between the intersection and the union of the two shadows, as a moving
   convex shadow does. On the analytic discs and ellipses of the tests this changes no pixel;
