@@ -25,7 +25,7 @@ array                  shape, dtype                chunks
 =====================  ==========================  =========================================
 ``images``             (n, H, W, C) float32         (1, TILE, TILE, C): the measured images
 ``diffuse``            (n, H, W, C) float32         (1, TILE, TILE, C): their ``D``
-``lit``                (m, H, ceil(W/8)) uint8      (1, TILE, TILE/8): shadow maps, rows packed
+``lit``                (m, H, ceil(W/8)) uint8      (64, TILE, TILE/8): shadow maps, rows packed
 ``highlight_offsets``  (m + 1,) int64               ``H_k`` is entries ``offsets[k]:[k+1]``
 ``highlight_indices``  (total,) int32               flat pixel indices, ascending per light
 ``highlight_values``   (total, C) float32           (so a tile's rows are one range)
@@ -617,6 +617,13 @@ def create_image_array(group, name: str, shape, side: int = TILE) -> "zarr.Array
                               chunks=_image_chunks(shape, side))
 
 
+#: Shadow maps per chunk of the stored ``lit`` array. They are always read all together, and
+#: zarr's cost per chunk read (about 1.4 ms) made one chunk per map the largest part of
+#: reading a tile: 0.32 s of about 0.5 s for the 224 maps of a 640 x 640 px tile, 0.02-0.05
+#: s in chunks of 64. Models written with one map per chunk read as before.
+LIT_MAPS_PER_CHUNK = 64
+
+
 def write_state(model: SuperresModel, root, images: bool = True, side: int = TILE) -> None:
     """Write the fitted state of ``model`` into the zarr group ``root`` (the arrays of the
     module docstring; ``images=False`` leaves out the measured images, which a tiled model
@@ -632,7 +639,8 @@ def write_state(model: SuperresModel, root, images: bool = True, side: int = TIL
             array[i] = stack[i]
     width = (w + 7) // 8
     lit = root.create_array("lit", shape=(model.k, h, width), dtype="uint8",
-                            chunks=(1, min(side, h), min(max(side // 8, 1), width)))
+                            chunks=(min(LIT_MAPS_PER_CHUNK, model.k), min(side, h),
+                                    min(max(side // 8, 1), width)))
     for start in range(0, model.k, 256):
         block = maps.lit_all(np.arange(start, min(start + 256, model.k)))
         lit[start:start + len(block)] = np.packbits(block, axis=2)

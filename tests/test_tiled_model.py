@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zarr
 
 from conftest import run_cli, save_scene_capture
 from relume import relight
@@ -16,7 +17,7 @@ from relume.capture import load_zarr
 from relume.config import Config
 from relume.errors import ModelError
 from relume.executor import ProcessExecutor, SerialExecutor
-from relume.model import MODEL_FORMAT_VERSION, load_model
+from relume.model import LIT_MAPS_PER_CHUNK, MODEL_FORMAT_VERSION, load_model
 from relume.pipeline import upsample, upsample_model
 from relume.synthetic import default_scene, dome_directions, render_field
 from relume.tiled_model import TiledSuperresModel, fit_tiled
@@ -68,6 +69,8 @@ def test_a_tiled_fit_writes_one_state_per_tile_and_the_images_once(model_folder,
     crop = model.tile_model(1)
     assert crop.shape == (64, 192, 3) and crop.origin == (0, 0)   # the tile and its halo
     assert model.tile_model(2).origin == (0, 64)
+    lit = zarr.open_array(str(model_folder / "data.zarr" / "tiles" / "00001" / "lit"), mode="r")
+    assert lit.chunks[0] == min(LIT_MAPS_PER_CHUNK, lit.shape[0]) > 1   # read in few chunks
 
 
 def test_rendering_a_dense_direction_gives_the_tiled_upsampling_bytes(model_folder,
