@@ -18,8 +18,8 @@ from scipy.spatial import cKDTree
 from relume.config import DEFAULTS
 from relume.sphere import normalize
 
-__all__ = ["blur_neighbours", "blurred_shadow", "blurred_shadows", "measured_blurred_shadows",
-           "target_shadow"]
+__all__ = ["MeasuredBlurredShadows", "blur_neighbours", "blurred_shadow", "blurred_shadows",
+           "measured_blurred_shadows", "target_shadow"]
 
 #: The defaults: the configuration's ``synthesis`` section.
 _SYNTH = DEFAULTS.synthesis
@@ -115,6 +115,43 @@ def target_shadow(maps, index: int, *, neighbours: int = _SYNTH.shadow_blur_neig
         return blurred
     own = maps.lit(index).astype(np.float32)
     return (maps.shadow_trust * own + (1.0 - maps.shadow_trust) * blurred).astype(np.float32)
+
+
+class MeasuredBlurredShadows:
+    """The ``Sbar`` of every measured direction (:func:`measured_blurred_shadows`) as an
+    (n, H, W) float32 array-like whose maps are computed on first use and kept: a point light
+    rendered from a stored model needs those of its triangle's corners and of the SH fit's
+    candidates, not all n. Indexing with a light, a sequence of lights or a slice gives
+    numpy arrays with the same numbers as the whole stack; ``np.asarray`` computes them all.
+    """
+
+    def __init__(self, maps, *, neighbours: int = _SYNTH.shadow_blur_neighbours) -> None:
+        self.maps = maps
+        self.nearest = blur_neighbours(maps.directions, maps.directions[:maps.n_measured],
+                                       neighbours=neighbours)
+        self.shape = (maps.n_measured,) + tuple(maps.image_shape[:2])
+        self.dtype = np.dtype(np.float32)
+        self.ndim = 3
+        self._maps: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _map(self, light: int) -> np.ndarray:
+        if light not in self._maps:
+            self._maps[light] = _mean_of_maps(self.maps, self.nearest[light])
+        return self._maps[light]
+
+    def __getitem__(self, index):
+        if isinstance(index, (int, np.integer)):
+            return self._map(int(index) % len(self))
+        lights = np.arange(len(self))[index]
+        return np.stack([self._map(int(i)) for i in lights]) if len(lights) else \
+            np.zeros((0,) + self.shape[1:], np.float32)
+
+    def __array__(self, dtype=None, copy=None):
+        stack = self[:]
+        return stack if dtype is None else stack.astype(dtype)
 
 
 def measured_blurred_shadows(maps, *, neighbours: int = _SYNTH.shadow_blur_neighbours

@@ -248,9 +248,18 @@ class SuperresModel(RelightingModel):
     @property
     def sbar_measured(self) -> np.ndarray:
         """(n, H, W) float32, the measured directions' blurred shadow maps ``Sbar`` (paper
-        6.1), computed on the first synthesis (a frame at a measured light needs none)."""
+        6.1), computed on the first synthesis (a frame at a measured light needs none); for a
+        model whose ``D`` is read on demand (a stored tile), a
+        :class:`relume.blurred_shadows.MeasuredBlurredShadows` that makes each map when it
+        is first used."""
         if self._sbar_measured is None:
-            self._sbar_measured = _measured_sbar(self.maps, self.config)
+            if isinstance(self.diffuse, StoredImages):
+                from relume.blurred_shadows import MeasuredBlurredShadows
+
+                self._sbar_measured = MeasuredBlurredShadows(
+                    self.maps, neighbours=self.config.synthesis.shadow_blur_neighbours)
+            else:
+                self._sbar_measured = _measured_sbar(self.maps, self.config)
         return self._sbar_measured
 
     def _fitted(self) -> None:

@@ -394,14 +394,15 @@ def sh_candidates(direction: np.ndarray, measured_directions: np.ndarray,
 
 def candidate_stacks(diffuse, sbar_measured, cand: np.ndarray):
     """The kernel's flat (n, P, C) samples, (n, P) states and the rows of the candidates in
-    them: the arrays themselves, or for a stack read on demand
-    (:class:`relume.field.StoredImages`) the candidates' images alone (the same numbers)."""
+    them: the arrays themselves, or for stacks made on demand
+    (:class:`relume.field.StoredImages`,
+    :class:`relume.blurred_shadows.MeasuredBlurredShadows`) the candidates' alone (the same
+    numbers)."""
     n, h, w, c = diffuse.shape
-    if isinstance(diffuse, np.ndarray):
-        return (diffuse.reshape(n, h * w, c), np.asarray(sbar_measured).reshape(n, h * w),
-                cand)
+    if isinstance(diffuse, np.ndarray) and isinstance(sbar_measured, np.ndarray):
+        return diffuse.reshape(n, h * w, c), sbar_measured.reshape(n, h * w), cand
     samples = np.ascontiguousarray(diffuse[cand], np.float32).reshape(len(cand), h * w, c)
-    states = np.ascontiguousarray(np.asarray(sbar_measured)[cand]).reshape(len(cand), h * w)
+    states = np.ascontiguousarray(sbar_measured[cand], np.float32).reshape(len(cand), h * w)
     return samples, states, np.arange(len(cand), dtype=np.int64)
 
 

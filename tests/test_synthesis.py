@@ -8,8 +8,8 @@ import pytest
 from scipy.ndimage import binary_dilation
 
 from relume.sphere import barycentric_weights, nearest_directions, real_sh, triangulate
-from relume.blurred_shadows import (blur_neighbours, blurred_shadow, blurred_shadows,
-                                    measured_blurred_shadows)
+from relume.blurred_shadows import (MeasuredBlurredShadows, blur_neighbours, blurred_shadow,
+                                    blurred_shadows, measured_blurred_shadows)
 from relume.priors import regularise
 from relume.reconstruction import reconstruct
 from relume.synthesis import synthesise
@@ -169,6 +169,13 @@ def test_blurred_shadow_is_mean_of_nearest_maps():
     measured = measured_blurred_shadows(maps)
     assert measured.shape == (30, 4, 5) and measured.dtype == np.float32
     np.testing.assert_allclose(measured[3], both[0])
+    lazy = MeasuredBlurredShadows(maps)                # made map by map, the same numbers
+    assert lazy.shape == measured.shape and len(lazy) == 30
+    np.testing.assert_array_equal(lazy[7], measured[7])
+    np.testing.assert_array_equal(lazy[np.array([29, 0, 7])], measured[[29, 0, 7]])
+    assert sorted(lazy._maps) == [0, 7, 29]            # only the maps asked for were made
+    np.testing.assert_array_equal(lazy[2:5], measured[2:5])
+    np.testing.assert_array_equal(np.asarray(lazy), measured)
 
 
 # ---------------------------------------------------------------------------------------------
