@@ -9,7 +9,8 @@ that need it, chunks of pixels in parallel. Within a chunk the pixels with enoug
 the two-band fit are fitted 64 side by side: every step of the IRLS (normal equations, the
 4x4 solves, residuals, weighted medians, robust weights) is a loop across these lanes, which
 the compiler turns into SIMD instructions, with a lane that has stopped masked out. That is
-2x faster than one pixel after another (``benchmarks/kernel_speed.py``); the 4x4 systems,
+2.3x faster than one pixel after another (``benchmarks/kernel_speed.py``: 0.65 -> 0.28 s for
+262,144 pixels); the 4x4 systems,
 symmetric positive definite by construction, are solved without pivoting and the weighted
 median is found by counting rather than sorting, so the values agree with the per-pixel
 algorithm to about 1e-8 relative, not bit for bit.
@@ -34,8 +35,10 @@ _SYNTH = DEFAULTS.synthesis
 
 
 _CHUNK = 512  # pixels per parallel work item of the SH fit
-#: pixels fitted side by side: the inner loops of the IRLS run across them, so the compiler
-#: vectorises them (it does not for a loop of constant length this short, which it unrolls)
+#: Pixels fitted side by side: the inner loops of the IRLS run across them, so the compiler
+#: vectorises them. The loops take the lane count from their buffers' shape, not from this
+#: constant (LLVM unrolls a loop of known short length and then leaves it scalar), and every
+#: per-lane buffer is a 1-D array of its own (rows of a 2-D one are typed non-contiguous).
 _LANES = 64
 #: ``(Y_0 / Y_1)^2`` of the real SH: a slope coefficient's variance in direction units.
 _SLOPE_UNITS = (0.28209479 / 0.48860251) ** 2
