@@ -162,7 +162,7 @@ def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease):  # pragm
     Only the pixels where ``u != v`` at the start are visited (:func:`_moving_pixels`): where
     the two images agree both time derivatives are zero, so such a pixel never changes and
     adds exactly 0 to the sum. The numbers are those of a sweep over the whole window, in
-    raster order, at a quarter of its cost where the maps differ along thin bands."""
+    raster order (module docstring: two thirds of the time on a real capture's edges)."""
     h, w = u.shape
     n_active = 0
     total = 0.0

@@ -10,10 +10,9 @@ the two-band fit are fitted 64 side by side: every step of the IRLS (normal equa
 4x4 solves, residuals, weighted medians, robust weights) is a loop across these lanes, which
 the compiler turns into SIMD instructions, with a lane that has stopped masked out. That is
 2.3x faster than one pixel after another (``benchmarks/kernel_speed.py``: 0.65 -> 0.28 s for
-262,144 pixels); the 4x4 systems,
-symmetric positive definite by construction, are solved without pivoting and the weighted
-median is found by counting rather than sorting, so the values agree with the per-pixel
-algorithm to about 1e-8 relative, not bit for bit.
+262,144 pixels). The 4x4 systems, symmetric positive definite by construction, are solved
+without pivoting and the weighted median is found by counting rather than sorting, so the
+values agree with the per-pixel algorithm to about 1e-8 relative, not bit for bit.
 """
 
 from __future__ import annotations
@@ -46,31 +45,28 @@ _SLOPE_UNITS = (0.28209479 / 0.48860251) ** 2
 
 @njit(cache=True, nogil=True)
 def _count_and_band0(q, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight,
-                     min_samples, values, ok):  # pragma: no cover - numba
+                     min_samples, values, ok, weighted):  # pragma: no cover - numba
     """How many candidates see pixel ``pixels[q]`` in the wanted state; with fewer than
     ``min_samples`` (but some) its band-0 fit, the prior-weighted mean, is written (code 1)
-    and with none code 0."""
+    and with none code 0. ``weighted`` (C,) is scratch."""
     p = pixels[q]
     channels = diffuse.shape[2]
     count = 0
     total = 0.0
+    weighted[:] = 0.0
     for j in range(cand.shape[0]):
         s = sbar[cand[j], p]
         w = s if lit_state else 1.0 - s
         if w > min_weight:
             count += 1
             total += w * proximity[j]
+            for c in range(channels):
+                weighted[c] += w * proximity[j] * diffuse[cand[j], p, c]
     if count == 0:
         ok[q] = 0
     elif count < min_samples:
         for c in range(channels):
-            v = 0.0
-            for j in range(cand.shape[0]):
-                s = sbar[cand[j], p]
-                w = s if lit_state else 1.0 - s
-                if w > min_weight:
-                    v += w * proximity[j] * diffuse[cand[j], p, c]
-            values[q, c] = max(v / total, 0.0)
+            values[q, c] = max(weighted[c] / total, 0.0)
         ok[q] = 1
     return count
 
@@ -341,10 +337,11 @@ def _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
     band-0 and empty ones one by one, then the two-band fits in groups of ``_LANES``."""
     start, stop = chunk * _CHUNK, min((chunk + 1) * _CHUNK, pixels.shape[0])
     todo = np.empty(stop - start, np.int64)
+    weighted = np.empty(diffuse.shape[2])
     n_todo = 0
     for q in range(start, stop):
         if _count_and_band0(q, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight,
-                            min_samples, values, ok) >= min_samples:
+                            min_samples, values, ok, weighted) >= min_samples:
             todo[n_todo] = q
             n_todo += 1
     if n_todo == 0:
