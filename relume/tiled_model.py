@@ -22,7 +22,9 @@ A tile's crop is read when a render needs it (its measured images only as far as
 needs them, when the model mixes in no other predictor) and kept in a small
 least-recently-used cache (``execution.cache_tiles``); a model of more tiles than that renders
 its tiles on the executor, each worker reading one at a time. The cache never changes a
-result.
+result. A caller that needs many directions renders tile-major
+(:meth:`TiledSuperresModel.map_tiles`): the export's node values read each tile once for all
+their directions (a 4-tile 256x64 model's viewer export went from 52.6 s to 4.5 s).
 """
 
 from __future__ import annotations
@@ -293,18 +295,40 @@ class TiledSuperresModel(RelightingModel):
     def _per_tile(self, method: str, argument: np.ndarray, shape: tuple) -> np.ndarray:
         """``method(argument)`` of every tile's model, its core written into an array of
         ``shape`` (the image axes the last three, or the last two and a channel axis)."""
+        return self.map_tiles(TileCall(method, argument), shape)
+
+    def map_tiles(self, function, shape: tuple, progress: bool = False) -> np.ndarray:
+        """``function(tile_model)`` for every tile, the cores of its results stitched into one
+        float32 array of ``shape`` (its last three axes the image's rows, columns and
+        channels; ``function`` returns the same leading axes over the tile's crop).
+
+        This is how a caller needing many directions renders tile-major: each tile's state is
+        read, and its dense images synthesised, once for all of them (the export's node
+        values, :func:`relume.export.sampling.node_values`), instead of once per call of
+        :meth:`render`. ``function`` must be picklable (a module-level function, a
+        :func:`functools.partial` of one, or a :class:`TileCall`) and must treat every
+        pixel independently of the others, so that the stitched cores are what one model of
+        the whole image would give. A model of more tiles than ``execution.cache_tiles``
+        runs them on the executor; ``progress`` counts the tiles on a terminal."""
+        from relume.executor import counted
+        from relume.progress import progress as progress_of
+
         out = np.zeros(shape, np.float32)
         spatial = (slice(None),) * (len(shape) - 3)
-        if len(self.tiles) <= self.tiles_cached():
-            for tile in self.tiles:
-                result = getattr(self.tile_model(tile.index), method)(argument)
-                out[spatial + tile.core] = result[spatial + tile.inner]
-            return out
-        inputs = {"folder": str(self.path), "manifest": self.manifest, "config": self.config,
-                  "method": method, "argument": argument}
-        with open_executor(self.executor, self.config.execution) as executor:
-            for tile, core in zip(self.tiles, executor.map(_tile_core, self.tiles, inputs, 1)):
-                out[spatial + tile.core] = core
+        bar = progress_of(total=len(self.tiles), desc="tiles", unit="tile", enabled=progress)
+        with bar:
+            if len(self.tiles) <= self.tiles_cached():
+                for tile in self.tiles:
+                    out[spatial + tile.core] = function(self.tile_model(tile.index))[
+                        spatial + tile.inner]
+                    bar.update()
+                return out
+            inputs = {"folder": str(self.path), "manifest": self.manifest,
+                      "config": self.config, "function": function}
+            with open_executor(self.executor, self.config.execution) as executor:
+                cores = counted(executor.map(_tile_core, self.tiles, inputs, 1), bar)
+                for core, tile in zip(cores, self.tiles):
+                    out[spatial + tile.core] = core
         return out
 
     # --- tiles -----------------------------------------------------------------------------
@@ -351,13 +375,24 @@ class TiledSuperresModel(RelightingModel):
                 f"{len(self.tiles)} tiles>")
 
 
+class TileCall:
+    """``model.method(argument)``: a picklable call of a tile model's method
+    (:meth:`TiledSuperresModel.map_tiles`)."""
+
+    def __init__(self, method: str, argument: np.ndarray) -> None:
+        self.method, self.argument = method, argument
+
+    def __call__(self, model) -> np.ndarray:
+        return getattr(model, self.method)(self.argument)
+
+
 def _tile_core(tile: Tile, inputs: dict) -> np.ndarray:
-    """``method(argument)`` of one tile's model, its core (a task of the executor)."""
+    """``inputs["function"]`` of one tile's model, its core (a task of the executor)."""
     from relume.executor import SerialExecutor
 
     model = read_tile_model(Path(inputs["folder"]), tile, inputs["config"], SerialExecutor(),
                             inputs["manifest"])
-    result = getattr(model, inputs["method"])(inputs["argument"])
+    result = inputs["function"](model)
     spatial = (slice(None),) * (result.ndim - 3)
     return np.ascontiguousarray(result[spatial + tile.inner])
 

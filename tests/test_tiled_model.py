@@ -148,6 +148,47 @@ def test_an_openlime_export_of_a_tiled_model_is_that_of_the_dense_field_relit(
         assert a.shape == (64, 256, 3) and np.abs(a - b).mean() < 0.05, name
 
 
+def test_an_export_reads_each_tile_once_and_samples_what_rendering_gives(model_folder,
+                                                                          monkeypatch) -> None:
+    """The export's node values are rendered tile-major (every direction of a tile at once):
+    each tile is read once, not once per block of directions, and the values are those of
+    the stitched renderings (the least-squares fit per tile within float rounding)."""
+    from relume import tiled_model
+    from relume.export.sampling import node_values
+
+    reads = []
+    read = tiled_model.read_tile_model
+
+    def counting_read(folder, tile, *args, **kwargs):
+        reads.append(tile.index)
+        return read(folder, tile, *args, **kwargs)
+
+    class RenderOnly:
+        """The model seen only through ``render`` (so rendered call by call)."""
+
+        def __init__(self, model):
+            self.model, self.shape = model, model.shape
+
+        def render(self, directions):
+            return self.model.render(directions)
+
+    monkeypatch.setattr(tiled_model, "read_tile_model", counting_read)
+    model = load_model(model_folder, executor=SerialExecutor())
+    lights = model.measured_directions
+    for fit in ("sample", "least_squares"):
+        reads.clear()
+        where, values = node_values(model, 4, lights, fit=fit)
+        assert sorted(reads) == [0, 1, 2, 3], fit
+        same_where, stitched = node_values(RenderOnly(model), 4, lights, fit=fit)
+        assert len(reads) > 8                         # per block of directions, every tile
+        np.testing.assert_array_equal(where, same_where)
+        assert values.shape == (16, 64, 256, 3) and values.std() > 0.01
+        if fit == "sample":
+            np.testing.assert_array_equal(values, stitched)
+        else:
+            np.testing.assert_allclose(values, stitched, atol=1e-5)
+
+
 def test_upsampling_a_tiled_model_gives_the_tiled_upsampling_bytes(model_folder, dense,
                                                                    tmp_path: Path) -> None:
     output = tmp_path / "from-model.zarr"

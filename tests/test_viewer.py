@@ -242,6 +242,26 @@ def test_cli_view_of_a_model_exports_it_first(tmp_path):
     assert (web / "info.json").is_file() and (web / "compare" / "info.json").is_file()
 
 
+def test_cli_view_of_a_model_fitted_tile_by_tile_exports_it_first(tmp_path):
+    """A tiled model (three 64-px tiles, more than the two a process keeps) is exported
+    tile-major and served like any other."""
+    from conftest import save_scene_capture
+
+    capture = save_scene_capture(tmp_path / "capture", 160, 64, 10)
+    model_dir, web = tmp_path / "m.model", tmp_path / "web"
+    fitted = CliRunner().invoke(main, ["fit", str(capture), "--levels", "1", "--no-priors",
+                                       "--tile-size", "64", "--workers", "1",
+                                       "-o", str(model_dir)])
+    assert fitted.exit_code == 0, fitted.output
+    assert "3 tiles" in fitted.output
+    with relume_view(model_dir, "-o", web) as url:
+        with urllib.request.urlopen(url + "viewer.json", timeout=5) as response:
+            layers = [layer["name"] for layer in json.loads(response.read())["layers"]]
+    assert layers == ["superres"]
+    info = json.loads((web / "info.json").read_text())
+    assert (info["width"], info["height"]) == (160, 64)
+
+
 def test_cli_view_of_an_export_refuses_model_options(export_folder):
     result = CliRunner().invoke(main, ["view", str(export_folder), "--compare", "linear"])
     assert result.exit_code == 2 and "apply to a MODEL" in result.output

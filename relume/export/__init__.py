@@ -70,8 +70,9 @@ def model_lights(model) -> np.ndarray:
     """The measured light directions of a model's capture (a superres model's measured
     lights, not its dense directions)."""
     from relume.model import SuperresModel
+    from relume.tiled_model import TiledSuperresModel
 
-    if isinstance(model, SuperresModel):
+    if isinstance(model, (SuperresModel, TiledSuperresModel)):
         return np.asarray(model.measured_field().directions, dtype=np.float64)
     return np.asarray(model.directions, dtype=np.float64)
 

@@ -29,6 +29,8 @@ shows them.
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import scipy.sparse
 
@@ -202,6 +204,8 @@ def node_values(model, resolution: int, lights: np.ndarray, fit: str = "least_sq
         Pull towards each node's own sample, relative to the mean diagonal of the normal
         equations (``export.node_ridge``).
     progress : bool, default False
+        A progress bar on a terminal: of directions, or of tiles for a model fitted tile by
+        tile (:class:`relume.tiled_model.TiledSuperresModel`, which renders tile-major).
     block : int, default 8
         Directions rendered per call.
 
@@ -211,13 +215,30 @@ def node_values(model, resolution: int, lights: np.ndarray, fit: str = "least_sq
         Where each node was sampled.
     values : ndarray, shape (resolution^2, H, W, 3), float32
     """
+    if fit not in ("least_squares", "sample"):
+        raise ValueError(f"node fit must be 'least_squares' or 'sample', got {fit!r}")
     lowest = lowest_elevation_deg(lights) if len(lights) else 0.0
     where = sampling_directions(octahedral_directions(resolution), lowest)
+    fit_nodes = partial(_fitted_node_values, where=where, resolution=resolution,
+                        lowest=lowest, fit=fit, oversampling=oversampling, ridge=ridge,
+                        block=block)
+    if hasattr(model, "map_tiles"):
+        # a model fitted tile by tile: each tile renders every direction at once, reading its
+        # state and synthesising its dense images once (every step below is per pixel)
+        h, w, _ = model.shape
+        return where, model.map_tiles(fit_nodes, (len(where), h, w, 3), progress=progress)
+    return where, fit_nodes(model, progress=progress)
+
+
+def _fitted_node_values(model, where: np.ndarray, resolution: int, lowest: float, fit: str,
+                        oversampling: int, ridge: float, block: int,
+                        progress: bool = False) -> np.ndarray:
+    """The node values of :func:`node_values` over the whole of ``model``'s image: its samples
+    at ``where``, least-squares fitted (``fit``) over the spread of directions down to
+    ``lowest`` degrees."""
     samples = sample_srgb(model, where, progress=progress, block=block)
     if fit == "sample":
-        return where, samples
-    if fit != "least_squares":
-        raise ValueError(f"node fit must be 'least_squares' or 'sample', got {fit!r}")
+        return samples
     spread = sphere.fibonacci_cap(oversampling * len(where), np.radians(90.0 - lowest))
     # rendered cell by cell, so that a superres model's cache of dense images keeps the few
     # a block needs (the sum below does not depend on the order)
@@ -231,4 +252,4 @@ def node_values(model, resolution: int, lights: np.ndarray, fit: str = "least_sq
         rendered = sample_srgb(model, spread[start:start + 4 * block], block=block)
         right += design[start:start + 4 * block].T @ rendered.reshape(len(rendered), -1)
     inverse = np.linalg.inv(normal + pull * np.eye(len(where))).astype(np.float32)
-    return where, (inverse @ right).reshape(samples.shape)
+    return (inverse @ right).reshape(samples.shape)
