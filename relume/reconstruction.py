@@ -169,7 +169,13 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     direction : (3,) the target direction ``k``.
     triangle : (3,) int, measured directions of the triangle containing ``k``.
     weights : (3,) its barycentric weights.
-    sbar_k : (H, W) blurred shadow map of ``k`` (:func:`relume.blurred_shadows.blurred_shadow`).
+    sbar_k : (H, W) blurred shadow map of ``k`` (:func:`relume.blurred_shadows.blurred_shadow`),
+        or a list of such maps of the same target: then a list of Reconstructions, one per
+        map, each equal to the one of its map alone. Their hypotheses are computed once,
+        where any map needs them: a pixel's hypotheses depend on that pixel only (the SH fit
+        does not depend on the other pixels of a call, ``tests/test_shfit.py``), so only the
+        masks and the mix differ (the validation of sharp shadow maps reconstructs each of
+        its targets with two maps).
     sbar_measured : (n, H, W) blurred shadow maps of the measured directions.
     diffuse : (n, H, W, C) highlight-free measured images ``D`` (an array, or a
         :class:`relume.field.StoredImages` of which only the images used are read).
@@ -180,7 +186,7 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
 
     Returns
     -------
-    Reconstruction
+    Reconstruction, or a list of them when ``sbar_k`` is a list
 
     References
     ----------
@@ -188,16 +194,16 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     """
     if not isinstance(diffuse, StoredImages):    # a stored stack is read as needed
         diffuse = np.asarray(diffuse, dtype=np.float32)
-    sbar_k = np.asarray(sbar_k, dtype=np.float32)
+    several = isinstance(sbar_k, (list, tuple))
+    maps = [np.asarray(m, dtype=np.float32) for m in (sbar_k if several else [sbar_k])]
     weights = np.asarray(weights, dtype=np.float64)
     keep = weights > DROP_BELOW
     corners = np.asarray(triangle)[keep]
     w = weights[keep]
     h, wd, c = diffuse.shape[1:]
     if len(corners) == 0:
-        zero = np.zeros((h, wd, c), np.float32)
-        none = np.zeros((h, wd), bool)
-        return Reconstruction(zero, zero.copy(), zero.copy(), none, none.copy(), none.copy())
+        results = [_black(h, wd, c) for _ in maps]
+        return results if several else results[0]
     w = w / w.sum()
     interp = interpolate(diffuse, corners, w)
     sbar_c = sbar_measured[corners]
@@ -207,17 +213,46 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
                        slope_ridge=slope_ridge, spread_limit=spread_limit,
                        irls_tolerance=irls_tolerance)
     direction = normalize(np.asarray(direction, dtype=np.float64))
-    need_lit, need_sh = sbar_k > 0, sbar_k < 1
+    need_lit = np.logical_or.reduce([m > 0 for m in maps])
+    need_sh = np.logical_or.reduce([m < 1 for m in maps])
     reliable_lit, reliable_sh = np.all(sbar_c >= 1.0, axis=0), np.all(sbar_c <= 0.0, axis=0)
     fits = (need_lit & ~reliable_lit).any() or (need_sh & ~reliable_sh).any()
     if fits and isinstance(diffuse, StoredImages):  # the fit's candidates once for both states
         cand = sh_candidates(direction, measured_directions, sh_neighbours)[1]
         fit_options["stacks"] = candidate_stacks(diffuse, sbar_measured, cand)
     common = (direction, diffuse, sbar_measured, measured_directions, fit_options)
-    lit_part, done_lit, ext_lit, short_lit = _hypothesis(
-        True, need_lit, reliable_lit, interp, corners, w, sbar_c, *common)
-    shadow_part, done_sh, ext_sh, short_sh = _hypothesis(
-        False, need_sh, reliable_sh, interp, corners, w, sbar_c, *common)
+    lit = _hypothesis(True, need_lit, reliable_lit, interp, corners, w, sbar_c, *common)
+    shadowed = _hypothesis(False, need_sh, reliable_sh, interp, corners, w, sbar_c, *common)
+    results = [_mixed(m, lit, shadowed, interp, restrict=several) for m in maps]
+    return results if several else results[0]
+
+
+def _black(h: int, w: int, c: int) -> Reconstruction:
+    """The reconstruction of a target no corner has weight for."""
+    zero = np.zeros((h, w, c), np.float32)
+    none = np.zeros((h, w), bool)
+    return Reconstruction(zero, zero.copy(), zero.copy(), none, none.copy(), none.copy())
+
+
+def _restricted_to(hypothesis: tuple, needed: np.ndarray) -> tuple:
+    """A hypothesis of :func:`_hypothesis` as if computed only where ``needed``: its part
+    zero and its masks false elsewhere (a new part: the fallback fills it in place)."""
+    part, done, extrapolated, short = hypothesis
+    part = np.where(needed[..., None], part, np.float32(0)).astype(np.float32, copy=False)
+    return part, done & needed, extrapolated & needed, short & needed
+
+
+def _mixed(sbar_k: np.ndarray, lit: tuple, shadowed: tuple, interp: np.ndarray,
+           restrict: bool) -> Reconstruction:
+    """``Sbar_k R_lit + (1 - Sbar_k) R_shadowed`` of the hypotheses, the unfitted pixels
+    filled (:func:`_fall_back`); ``restrict``: the hypotheses were computed for several maps,
+    so are first cut to where ``sbar_k`` needs them (else they are used, and filled, in
+    place)."""
+    need_lit, need_sh = sbar_k > 0, sbar_k < 1
+    if restrict:
+        lit, shadowed = _restricted_to(lit, need_lit), _restricted_to(shadowed, need_sh)
+    lit_part, done_lit, ext_lit, short_lit = lit
+    shadow_part, done_sh, ext_sh, short_sh = shadowed
     fallback = short_lit | short_sh
     _fall_back(lit_part, need_lit & ~done_lit, shadow_part, done_sh, interp)
     _fall_back(shadow_part, need_sh & ~done_sh, lit_part, done_lit, interp)

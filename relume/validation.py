@@ -246,12 +246,9 @@ def _sharpness_errors(triple, inputs: dict):
     truth = encode(luminance(np.asarray(diffuse[m], np.float32)))
     sbar = s["sbar"].copy()   # the inputs are shared by all tasks, so read-only
     sbar[m] = 0.5        # m's own samples are neither lit nor shadowed enough to be fitted
-    errors = []
-    for sbar_m in (sharp, blurred):
-        reco = reconstruct(directions[m], np.array([i, j, i]), np.array([1.0 - t, t, 0.0]),
-                           sbar_m, sbar, diffuse, directions, **s["options"])
-        errors.append(np.abs(encode(luminance(reco.image)) - truth))
-    return errors
+    recos = reconstruct(directions[m], np.array([i, j, i]), np.array([1.0 - t, t, 0.0]),
+                        [sharp, blurred], sbar, diffuse, directions, **s["options"])
+    return [np.abs(encode(luminance(reco.image)) - truth) for reco in recos]
 
 
 def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndarray,

@@ -124,6 +124,36 @@ def test_never_nan_with_too_few_samples():
                                atol=1e-6)
 
 
+@pytest.mark.parametrize("sparse", [False, True])
+def test_several_maps_of_one_target_reconstruct_as_each_alone(sparse):
+    """``reconstruct`` of a list of maps (the sharp-shadow validation's two) shares the
+    hypotheses and returns, bit for bit, what each map gives alone: the parts, the mix and
+    every mask, fallbacks included (``sparse``: few samples lit at all)."""
+    d = dome_directions(40)
+    rng = np.random.default_rng(11)
+    diffuse = rng.uniform(0, 1, size=(40, 12, 10, 3)).astype(np.float32)
+    k = _midpoint_of_triangle(d, face=7)
+    tri, w = _target(d, k)
+    if sparse:
+        sbar = np.zeros((40, 12, 10), np.float32)
+        _, near = nearest_directions(d, k, 3)
+        sbar[near[0][:2], :5] = 1.0
+    else:
+        sbar = rng.choice(np.array([0.0, 0.5, 1.0], np.float32), size=(40, 12, 10))
+    sharp = (rng.uniform(size=(12, 10)) < 0.5).astype(np.float32)
+    blurred = np.round(3 * rng.uniform(size=(12, 10))).astype(np.float32) / 3
+    maps = [sharp, blurred, np.ones((12, 10), np.float32), np.zeros((12, 10), np.float32)]
+    together = reconstruct(k, tri, w, maps, sbar, diffuse, d)
+    assert len(together) == len(maps)
+    for sbar_k, reco in zip(maps, together):
+        alone = reconstruct(k, tri, w, sbar_k, sbar, diffuse, d)
+        for name in ("image", "lit_part", "shadow_part", "extrapolated", "uncertain",
+                     "fallback"):
+            np.testing.assert_array_equal(getattr(reco, name), getattr(alone, name), name)
+    assert together[0].fallback.any() and together[1].extrapolated.any()   # every case met
+    assert not together[2].shadow_part.any() and not together[3].lit_part.any()
+
+
 def test_zero_weights_reconstruct_black():
     d = dome_directions(20)
     diffuse = np.ones((20, 3, 3, 3), np.float32)
