@@ -468,10 +468,6 @@ class SynthesisConfig(Section):
         validation direction must lie (0.85).
     sharp_trust_t_range : positions (0-1) of a validation direction on its edge that count
         ([0.4, 0.6]: close enough to the midpoint that the level-set blend stands for it).
-    sharp_trust_max_steps : level-set steps of the validation's blends (count), or null: the
-        level sets' own ``max_iterations`` (300). A front moves at most half a pixel a step,
-        so ``2 * tiling.halo`` steps keep the blends, and so the trust, of a tile's crop equal
-        to the whole image's (docs/decisions.md, "spatial tiles").
     """
 
     key: ClassVar[str] = "synthesis"
@@ -496,7 +492,6 @@ class SynthesisConfig(Section):
     sharp_trust_evidence: float = setting(1e-4, 0.0)
     sharp_trust_min_opposition: float = setting(0.85, 0.0, 1.0)
     sharp_trust_t_range: tuple[float, float] = setting((0.4, 0.6), 0.0, 1.0, ordered=True)
-    sharp_trust_max_steps: int | None = setting(None, 1)
 
     def fit_options(self) -> dict:
         """The keyword arguments of :func:`relume.reconstruction.reconstruct` (the SH fit)."""

@@ -301,18 +301,9 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
             margin=synthesis.sharp_trust_margin, evidence=synthesis.sharp_trust_evidence,
             t_range=synthesis.sharp_trust_t_range,
             min_opposition=synthesis.sharp_trust_min_opposition,
-            reconstruct_options=synthesis.fit_options(),
-            levelset_options=_trust_levelset_options(level_sets, synthesis),
+            reconstruct_options=synthesis.fit_options(), levelset_options=level_sets,
             executor=executor)
     return maps
-
-
-def _trust_levelset_options(level_sets: dict, synthesis) -> dict:
-    """The level-set options of the sharp-shadow validation's blends: the level sets' own,
-    with ``synthesis.sharp_trust_max_steps`` steps at most when that is set."""
-    if synthesis.sharp_trust_max_steps is None:
-        return level_sets
-    return {**level_sets, "max_iterations": int(synthesis.sharp_trust_max_steps)}
 
 
 def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_params,

@@ -349,26 +349,6 @@ def test_sharp_shadows_trusted_where_the_edge_moves_smoothly_not_where_it_jumps(
     assert trust[True][band].mean() < 0.3
 
 
-def test_the_validation_blends_stop_at_sharp_trust_max_steps():
-    """``synthesis.sharp_trust_max_steps`` caps the level-set steps of the validation's blends
-    (so that a tile's trust does not depend on shadows further away than its halo): a cap of
-    the steps the blends take anyway changes nothing, one that stops them before the fronts
-    meet changes the trust."""
-    from relume.config import Config
-    from relume.segmentation import segment_field
-    from relume.synthetic import render_field
-    from relume.upsampling import upsample_segmentation
-
-    field = render_field(default_scene(40, 30), dome_directions(20))
-    seg = segment_field(field, Config(), workers=1)
-    trust = {}
-    for steps in (None, 300, 1):
-        config = Config().with_overrides({"levels": 1, "synthesis.sharp_trust_max_steps": steps})
-        trust[steps] = upsample_segmentation(field, seg, config).shadow_trust
-    np.testing.assert_array_equal(trust[300], trust[None])
-    assert np.abs(trust[1] - trust[None]).max() > 1e-4           # the cap reaches the blends
-
-
 def test_target_shadow_mixes_own_and_blurred_maps_by_the_trust():
     from relume.blurred_shadows import target_shadow
 
