@@ -670,14 +670,7 @@ def _ok(result: dict | None) -> bool:
 
 def target_lines(results: dict) -> list[str]:
     """The issue's targets that the cached rows can check."""
-    lines = []
-    small, large = results.get("analytic-1mp-w2"), results.get("analytic-24mp-w2")
-    if _ok(small) and _ok(large):
-        for stage in ("segmentation", "maps", "synthesis"):
-            a, b = small["per_unit"].get(stage), large["per_unit"].get(stage)
-            if a and b:
-                lines.append(f"cost per MP of {stage}, 24 MP / 1 MP: {b / a:.2f}x "
-                             f"(target <= 1.3x) {'ok' if b / a <= 1.3 else 'MISSED'}")
+    lines = scaling_lines(results)
     for name, result in results.items():
         if not _ok(result) or "segmentation" not in result["per_unit"]:
             continue
@@ -696,6 +689,36 @@ def target_lines(results: dict) -> list[str]:
     if len(commits) > 1:
         lines.append(f"note: the rows were measured on {len(commits)} commits: "
                      f"{', '.join(sorted(c[:10] for c in commits))}")
+    return lines
+
+
+def scaling_lines(results: dict) -> list[str]:
+    """The cost per megapixel of each stage of the 6 and 24 MP analytic rows against the 1 MP
+    row (the issue: within 1.3x), and the 24 MP x 60-light run's wall time (target 2 h),
+    projected from the largest row measured when its own row is missing."""
+    lines = []
+    small = results.get("analytic-1mp-w2")
+    for name in ("analytic-6mp-w2", "analytic-24mp-w2"):
+        large = results.get(name)
+        if not (_ok(small) and _ok(large)):
+            continue
+        ratios = {stage: large["per_unit"][stage] / small["per_unit"][stage]
+                  for stage in ("context", "segmentation", "maps", "synthesis")
+                  if small["per_unit"].get(stage) and large["per_unit"].get(stage)}
+        same = "same commit" if large["commit"] == small["commit"] else "different commits"
+        lines.append(f"cost per MP, {name} / analytic-1mp-w2 ({same}): "
+                     + ", ".join(f"{stage} {r:.2f}x" for stage, r in ratios.items())
+                     + f" (target <= 1.3x) {'ok' if max(ratios.values()) <= 1.3 else 'MISSED'}")
+    if not _ok(results.get("analytic-24mp-w2")):
+        source = next((n for n in ("analytic-6mp-w2", "analytic-1mp-w2") if _ok(results.get(n))),
+                      None)
+        if source is not None:
+            row = results[source]
+            seconds = row["wall_seconds"] * 24e6 / (row["height"] * row["width"])
+            lines.append(f"24 MP x 60 lights end to end, projected from {source} "
+                         f"({row['commit'][:10]}; wall time x 24 MP / its MP): {seconds:.0f} s = "
+                         f"{seconds / 3600:.2f} h (target <= 2 h) "
+                         f"{'ok' if seconds <= 7200 else 'MISSED'}")
     return lines
 
 
