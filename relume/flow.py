@@ -159,8 +159,11 @@ def matching_image(h: np.ndarray, channel: str = DEFAULTS.flow.channel) -> np.nd
     h = np.asarray(h, dtype=np.float32)
     if h.ndim == 2:
         return h
-    if channel == "max":
-        return h.max(axis=-1)
+    if channel == "max":     # channel by channel: numpy reduces a short last axis ~10x slower
+        grey = h[..., 0].copy()
+        for c in range(1, h.shape[-1]):
+            np.maximum(grey, h[..., c], out=grey)
+        return grey
     if channel == "luminance":
         return luminance(h)
     raise ValueError(f"unknown matching channel {channel!r}: use 'max' or 'luminance'")

@@ -35,6 +35,15 @@ from relume.sphere import barycentric_weights, edges, normalize, triangulate
 # Compact storage
 # ---------------------------------------------------------------------------------------------
 
+def nonzero_pixels(flat: np.ndarray) -> np.ndarray:
+    """Indices (int32) of the rows of ``flat`` (N, C) with any non-zero channel, compared
+    channel by channel (numpy's reduction over a short last axis is several times slower)."""
+    any_channel = flat[:, 0] != 0
+    for c in range(1, flat.shape[1]):
+        any_channel |= flat[:, c] != 0
+    return np.flatnonzero(any_channel).astype(np.int32)
+
+
 @dataclass
 class SparseLayers:
     """A stack of mostly-black images stored as (flat pixel index, value) pairs per image.
@@ -51,7 +60,7 @@ class SparseLayers:
     def append(self, image: np.ndarray) -> None:
         """Add one image (H, W, C); only its pixels with any non-zero channel are kept."""
         flat = np.asarray(image, dtype=np.float32).reshape(-1, self.shape[2])
-        nonzero = np.flatnonzero(np.any(flat != 0, axis=1)).astype(np.int32)
+        nonzero = nonzero_pixels(flat)
         self.indices.append(nonzero)
         self.values.append(flat[nonzero].copy())
 
@@ -193,7 +202,7 @@ def _edge_task(edge: tuple[int, int], inputs: dict):
                                              maps.flow_trust)
     packed, _ = pack_shadow_maps(lit_k[None])
     flat = highlight_k.reshape(-1, highlight_k.shape[-1])
-    nonzero = np.flatnonzero(np.any(flat != 0, axis=1)).astype(np.int32)
+    nonzero = nonzero_pixels(flat)
     warning = info.warning if info.vanished else None
     return packed[0], nonzero, flat[nonzero].copy(), warning
 
