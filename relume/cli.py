@@ -723,7 +723,7 @@ def export_for_viewing(model_folder, folder, compare: str | None, envmap, overwr
     model, field, config = export_models(model_folder, "superres", None, {})
     other = fit_method(field, compare, config) if compare else None
     report = export(model, "openlime", folder, config, overwrite=overwrite, progress=True,
-                    normals=estimate_unit_normals(field, config), compare=other,
+                    normals=estimate_unit_normals(field, config, model), compare=other,
                     envmap=read_envmap(envmap) if envmap else None)
     click.echo(f"exported {model_folder} to {folder} ({report.bytes / 1e6:.2f} MB)", err=True)
 
@@ -833,7 +833,8 @@ def export_command(source, to, output, method, config_file, resolution, planes, 
     model, field, config = export_models(source, method or "superres", config_file, load_kw)
     config = config.with_overrides(overrides)
     other = fit_method(field, compare, config) if compare else None
-    unit_normals = estimate_unit_normals(field, config) if normals and to == "openlime" else None
+    unit_normals = (estimate_unit_normals(field, config, model)
+                    if normals and to == "openlime" else None)
     environment = read_envmap(envmap) if envmap else None
     report = export(model, to, output, config, overwrite=overwrite, progress=True,
                     normals=unit_normals, compare=other, envmap=environment)
@@ -862,11 +863,14 @@ def export_models(source, method: str, config_file, load_kw: dict):
     return fit_method(field, method, config), field, config
 
 
-def estimate_unit_normals(field, config):
+def estimate_unit_normals(field, config, model=None):
     """Photometric-stereo normals of the capture (relume.normals), or None when it has too few
-    lights."""
-    from relume.normals import estimate_normals
+    lights; tile by tile when ``model`` was fitted tile by tile
+    (:func:`relume.normals.unit_normals`)."""
+    from relume.normals import estimate_normals, unit_normals
 
+    if hasattr(model, "map_tiles"):
+        return unit_normals(model, config, progress=True)
     if field.n < 3:
         return None
     result, _ = estimate_normals(field, config=config)

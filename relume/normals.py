@@ -660,6 +660,43 @@ def estimate_normals(source, directions: np.ndarray | None = None, *, config=Non
     return result, labels
 
 
+def unit_normals(model, config=None, progress: bool = False) -> np.ndarray | None:
+    """Unit normals (H, W, 3) of a fitted model's measured capture (:func:`estimate_normals`),
+    for an export's ``normals.jpg``; None when it has fewer than 3 lights.
+
+    A model fitted tile by tile (:class:`relume.tiled_model.TiledSuperresModel`) is estimated
+    tile by tile, on each tile's crop of the measured images, and the cores stitched
+    (:meth:`~relume.tiled_model.TiledSuperresModel.map_tiles`): the whole capture never has to
+    fit in memory (a 6 MP, 60-light capture held 7.9 GB and was still estimating after three
+    minutes). Every step is per pixel but the labels' highlight components and the rounds'
+    stopping test, which then see the crop: near a tile's border the normals may differ a
+    little from a whole-image estimate. ``progress`` counts the tiles on a terminal (log lines
+    elsewhere)."""
+    if model.n_measured < 3:
+        return None
+    if hasattr(model, "map_tiles"):
+        return model.map_tiles(_CropNormals(config), model.shape[:2] + (3,),
+                               progress=progress)
+    return estimate_normals(model.measured_field(), config=config)[0].normals
+
+
+class _CropNormals:
+    """:func:`estimate_normals` of one tile model's crop (a picklable task of
+    :meth:`relume.tiled_model.TiledSuperresModel.map_tiles`)."""
+
+    def __init__(self, config) -> None:
+        self.config = config
+
+    def __call__(self, tile_model) -> np.ndarray:
+        from relume.field import ReflectanceField
+
+        measured = tile_model.measured_field()
+        crop = ReflectanceField(np.asarray(measured.images[:], np.float32),
+                                measured.directions, measured.names,
+                                metadata={"full_sphere": measured.full_sphere})
+        return estimate_normals(crop, config=self.config)[0].normals
+
+
 # ---------------------------------------------------------------------------------------------
 # Writing (``relume normals``)
 # ---------------------------------------------------------------------------------------------

@@ -189,6 +189,31 @@ def test_an_export_reads_each_tile_once_and_samples_what_rendering_gives(model_f
             np.testing.assert_allclose(values, stitched, atol=1e-5)
 
 
+def test_an_exports_normals_are_estimated_tile_by_tile(model_folder, wide_field,
+                                                     monkeypatch) -> None:
+    """``normals.jpg`` of a tiled model's export: photometric stereo on each tile's crop, read
+    one tile at a time, close to the whole image's estimate (the labels' highlight components
+    see the crop)."""
+    from relume import tiled_model
+    from relume.normals import estimate_normals, unit_normals
+
+    reads = []
+    read = tiled_model.read_tile_model
+
+    def counting_read(folder, tile, *args, **kwargs):
+        reads.append(tile.index)
+        return read(folder, tile, *args, **kwargs)
+
+    monkeypatch.setattr(tiled_model, "read_tile_model", counting_read)
+    tiled = unit_normals(load_model(model_folder, executor=SerialExecutor()))
+    assert sorted(reads) == [0, 1, 2, 3]
+    whole = estimate_normals(wide_field)[0].normals
+    assert tiled.shape == whole.shape == (64, 256, 3)
+    np.testing.assert_allclose(np.linalg.norm(tiled, axis=-1), 1.0, atol=1e-5)
+    angle = np.degrees(np.arccos(np.clip(np.sum(tiled * whole, axis=-1), -1.0, 1.0)))
+    assert angle.max() < 1.0 and np.mean(angle == 0) > 0.9, (angle.max(), np.mean(angle == 0))
+
+
 def test_upsampling_a_tiled_model_gives_the_tiled_upsampling_bytes(model_folder, dense,
                                                                    tmp_path: Path) -> None:
     output = tmp_path / "from-model.zarr"
