@@ -676,7 +676,7 @@ def unit_normals(model, config=None, progress: bool = False) -> np.ndarray | Non
         return None
     if hasattr(model, "map_tiles"):
         return model.map_tiles(_CropNormals(config), model.shape[:2] + (3,),
-                               progress=progress)
+                               progress=progress, desc="normals")
     return estimate_normals(model.measured_field(), config=config)[0].normals
 
 

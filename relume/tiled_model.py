@@ -297,7 +297,8 @@ class TiledSuperresModel(RelightingModel):
         ``shape`` (the image axes the last three, or the last two and a channel axis)."""
         return self.map_tiles(TileCall(method, argument), shape)
 
-    def map_tiles(self, function, shape: tuple, progress: bool = False) -> np.ndarray:
+    def map_tiles(self, function, shape: tuple, progress: bool = False,
+                  desc: str = "tiles") -> np.ndarray:
         """``function(tile_model)`` for every tile, the cores of its results stitched into one
         float32 array of ``shape`` (its last three axes the image's rows, columns and
         channels; ``function`` returns the same leading axes over the tile's crop).
@@ -309,13 +310,14 @@ class TiledSuperresModel(RelightingModel):
         :func:`functools.partial` of one, or a :class:`TileCall`) and must treat every
         pixel independently of the others, so that the stitched cores are what one model of
         the whole image would give. A model of more tiles than ``execution.cache_tiles``
-        runs them on the executor; ``progress`` counts the tiles on a terminal."""
+        runs them on the executor; ``progress`` counts the tiles (a bar on a terminal, else log
+        lines naming the stage ``desc``)."""
         from relume.executor import counted
         from relume.progress import progress as progress_of
 
         out = np.zeros(shape, np.float32)
         spatial = (slice(None),) * (len(shape) - 3)
-        bar = progress_of(total=len(self.tiles), desc="tiles", unit="tile", enabled=progress)
+        bar = progress_of(total=len(self.tiles), desc=desc, unit="tile", enabled=progress)
         with bar:
             if len(self.tiles) <= self.tiles_cached():
                 for tile in self.tiles:

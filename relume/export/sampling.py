@@ -226,7 +226,8 @@ def node_values(model, resolution: int, lights: np.ndarray, fit: str = "least_sq
         # a model fitted tile by tile: each tile renders every direction at once, reading its
         # state and synthesising its dense images once (every step below is per pixel)
         h, w, _ = model.shape
-        return where, model.map_tiles(fit_nodes, (len(where), h, w, 3), progress=progress)
+        return where, model.map_tiles(fit_nodes, (len(where), h, w, 3), progress=progress,
+                                      desc="sampling")
     return where, fit_nodes(model, progress=progress)
 
 
