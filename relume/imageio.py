@@ -71,6 +71,17 @@ def decode(values: np.ndarray, encoding: str) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def decode_codes(codes: np.ndarray, bit_depth: str, encoding: str) -> np.ndarray:
+    """Decode the integer codes of an 8- or 16-bit image (``bit_depth`` ``"8"`` or ``"16"``)
+    from ``encoding`` to linear float32: :func:`decode` of ``codes / (2**bits - 1)``, the same
+    values, through a table of every code. Decoding the whole image in float64 held about ten
+    times the image's float32 size (3 GB for a 24 MP photograph) and took 3.6 s; the table
+    holds none of that."""
+    levels = 256 if bit_depth == "8" else 65536
+    table = decode(np.arange(levels, dtype=np.float64) / (levels - 1), encoding)
+    return table[codes]
+
+
 def encode(values: np.ndarray, encoding: str) -> np.ndarray:
     """Encode linear values to ``encoding`` in [0, 1] (float64)."""
     kind, gamma = parse_encoding(encoding)
@@ -148,8 +159,7 @@ def read_image(path: str | Path, encoding: str | None = None,
         pixels = raw.astype(np.float32)
     else:
         info.encoding = encoding or "srgb"
-        scale = 255.0 if depth == "8" else 65535.0
-        pixels = decode(raw.astype(np.float64) / scale, info.encoding)
+        pixels = decode_codes(raw, depth, info.encoding)
     if suffix in (".jpg", ".jpeg", ".png", ".tif", ".tiff"):
         pixels = _apply_exif_orientation(path, pixels, info)
         _check_colour_profile(path, info)

@@ -17,7 +17,7 @@ from relume.capture import save
 from relume.cli import main
 from relume.color import linear_to_srgb, srgb_to_linear
 from relume.errors import OutputError
-from relume.imageio import read_image, write_image
+from relume.imageio import decode, read_image, write_image
 
 
 def test_lp_tolerates_spaces_tabs_crlf_bom_and_blank_lines(tmp_path: Path) -> None:
@@ -108,6 +108,21 @@ def test_gamma_and_srgb_decoding(tmp_path: Path) -> None:
     assert gamma[0, 0, 0] == pytest.approx((128 / 255) ** 2.2, rel=1e-6)
     codes = np.arange(256) / 255.0
     np.testing.assert_allclose(linear_to_srgb(srgb_to_linear(codes)), codes, atol=1e-12)
+
+
+def test_integer_images_decode_every_code_as_the_float64_curve_does(tmp_path: Path) -> None:
+    """read_image decodes 8- and 16-bit codes through a table: bit for bit the float32 of the
+    curve computed in float64, for every 8-bit code and 16-bit codes across the range."""
+    eight = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    sixteen = np.concatenate([np.arange(0, 65536, 61), [65535]]).astype(np.uint16)
+    sixteen = sixteen.reshape(4, 269)  # 1076 codes, 0 and 65535 among them
+    for codes, top, name in ((eight, 255.0, "eight.png"), (sixteen, 65535.0, "sixteen.png")):
+        cv2.imwrite(str(tmp_path / name), codes)
+        for encoding in ("srgb", "linear", "gamma:2.2"):
+            image, _ = read_image(tmp_path / name, encoding=encoding)
+            expected = decode(codes.astype(np.float64) / top, encoding)
+            assert image.dtype == np.float32
+            assert np.array_equal(image[..., 0], expected), (name, encoding)
 
 
 def test_exif_orientation_is_applied_and_reported(tmp_path: Path) -> None:
