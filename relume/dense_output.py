@@ -159,7 +159,7 @@ def float16_error(images: np.ndarray, headroom: float = 1.0) -> tuple[float, flo
         images = np.asarray(images)
     stack = images if images.ndim > 1 else images[None]   # a lazy zarr stack stays on disk
     largest = relative = absolute = 0.0
-    for index in range(len(stack)):                       # one image in memory at a time
+    for index in range(stack.shape[0]):                   # one image in memory at a time
         image = np.asarray(stack[index], dtype=np.float32)
         magnitude = np.abs(image)
         largest = max(largest, float(magnitude.max()))

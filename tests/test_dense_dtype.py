@@ -67,3 +67,14 @@ def test_float16_error_and_range():
         float16_error(np.array([40000.0]), headroom=2.0)
     with pytest.raises(ConfigError, match="png16"):
         Config().with_overrides({"output.dtype": "float16", "output.format": "png16"})
+
+
+def test_float16_error_of_a_capture_decoded_into_a_store(capture, tmp_path):
+    """A capture larger than a tile is decoded into a zarr store and read lazily: the float16
+    check reads it image by image and finds what it finds in memory (it once failed on the
+    store's array, which has no len(), before any 24 MP float16 run could start)."""
+    from relume.capture import load_into_store
+
+    stored = load_into_store(capture, tmp_path / "capture.zarr", tile=64)
+    assert not isinstance(stored.images, np.ndarray)
+    assert float16_error(stored.images) == float16_error(relume.load(capture).images)
