@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,8 @@ __all__ = ["FORMATS", "disk_estimate", "disk_estimate_of", "exr_folder_to_zarr",
            "synthesised_names"]
 
 FORMATS = {"exr": ".exr", "png16": ".png", "zarr": ".exr"}
+#: Rows of one image the float16 check reads at a time (:func:`float16_error`).
+FLOAT16_CHECK_ROWS = 256
 
 
 # ---------------------------------------------------------------------------------------------
@@ -159,8 +162,8 @@ def float16_error(images: np.ndarray, headroom: float = 1.0) -> tuple[float, flo
         images = np.asarray(images)
     stack = images if images.ndim > 1 else images[None]   # a lazy zarr stack stays on disk
     largest = relative = absolute = 0.0
-    for index in range(stack.shape[0]):                   # one image in memory at a time
-        image = np.asarray(stack[index], dtype=np.float32)
+    for part in _image_parts(stack.shape):
+        image = np.asarray(stack[part], dtype=np.float32)
         magnitude = np.abs(image)
         largest = max(largest, float(magnitude.max()))
         if largest * headroom > float(np.finfo(np.float16).max):
@@ -174,6 +177,18 @@ def float16_error(images: np.ndarray, headroom: float = 1.0) -> tuple[float, flo
             relative = max(relative, float(np.max(error[normal] / magnitude[normal])))
         absolute = max(absolute, float(error.max()))
     return relative, absolute
+
+
+def _image_parts(shape: tuple, rows: int = FLOAT16_CHECK_ROWS) -> Iterator[tuple]:
+    """Index tuples that cover a stack of ``shape`` one image and ``rows`` rows at a time
+    (the check's temporaries are about eight times the part it reads; a whole 24 MP image at
+    once held 1.7 GB)."""
+    if len(shape) < 3:                                     # a stack of single values
+        yield from ((index,) for index in range(shape[0]))
+        return
+    for index in range(shape[0]):
+        for start in range(0, shape[1], rows):
+            yield index, slice(start, start + rows)
 
 
 def disk_estimate(field: ReflectanceField, config: Config) -> tuple[int, str]:
