@@ -30,16 +30,18 @@ _SEG, _FILL, _SHADOWS = DEFAULTS.segmentation, DEFAULTS.hole_filling, DEFAULTS.s
 
 
 def reference_image(images: np.ndarray, quantile: float = _SEG.reference_quantile,
-                    rows_per_chunk: int = 64) -> np.ndarray:
+                    rows_per_chunk: int = 64, cols_per_chunk: int | None = None) -> np.ndarray:
     """The reference image ``P`` of paper section 4: per pixel, the luminance at rank
     ``round(quantile * (n - 1))`` of its sorted luminances over all lights (METHOD.md).
 
-    Computed in strips of ``rows_per_chunk`` image rows with a partial sort, so memory stays at
-    one strip of luminances, never a sorted copy of the field.
+    Computed in blocks of ``rows_per_chunk`` image rows (and ``cols_per_chunk`` columns, the
+    whole width when None) with a partial sort, so memory stays at one block of luminances,
+    never a sorted copy of the field.
 
     Parameters
     ----------
-    images : (n, H, W, C) linear images (an array or any array-like indexable by rows).
+    images : (n, H, W, C) linear images (an array or any array-like indexable by rows and
+        columns, e.g. a zarr array: blocks of its chunks' size decode each chunk once).
     quantile : rank quantile in [0, 1]; 0.9 is the paper's choice (230 of 256).
 
     Returns
@@ -50,11 +52,24 @@ def reference_image(images: np.ndarray, quantile: float = _SEG.reference_quantil
         raise ValueError(f"quantile must be in [0, 1], got {quantile}")
     n, height, width = images.shape[:3]
     rank = int(round(quantile * (n - 1)))
+    cols = width if cols_per_chunk is None else cols_per_chunk
     out = np.empty((height, width), dtype=np.float32)
     for top in range(0, height, rows_per_chunk):
-        strip = luminance(np.asarray(images[:, top:top + rows_per_chunk]))
-        out[top:top + rows_per_chunk] = np.partition(strip, rank, axis=0)[rank]
+        rows = slice(top, top + rows_per_chunk)
+        for left in range(0, width, cols):
+            block = luminance(np.asarray(images[:, rows, left:left + cols]))
+            out[rows, left:left + cols] = np.partition(block, rank, axis=0)[rank]
     return out
+
+
+def _reading_block(images) -> tuple[int, int | None]:
+    """Rows and columns :func:`reference_image` reads at a time from ``images``: a zarr
+    array's chunk (each decoded once; a 512-px chunk of a 60-light store is 0.19 GB of
+    float32), else strips of 128 rows."""
+    chunks = getattr(images, "chunks", None)
+    if chunks is not None and len(chunks) >= 3:
+        return int(chunks[1]), int(chunks[2])
+    return 128, None
 
 
 # --------------------------------------------------------------------------------------------
@@ -644,9 +659,9 @@ def whole_image_context(images, directions: np.ndarray, config=None, full_sphere
     config = config or DEFAULTS
     seg, fill = config.segmentation, config.hole_filling
     n, height, width = images.shape[:3]
-    # strips of 128 rows: a quarter of a store's 512-row chunks decoded per read, and about
-    # 0.6 GB of a 6000-pixel-wide, 60-light capture in memory
-    reference = reference_image(images, seg.reference_quantile, rows_per_chunk=128)
+    rows, cols = _reading_block(images)
+    reference = reference_image(images, seg.reference_quantile, rows_per_chunk=rows,
+                                cols_per_chunk=cols)
     masks = np.empty((n, height, width), bool) if masks_out is None else masks_out
     variances = np.zeros(n)
     bar = progress_of(total=n, desc="highlight masks", unit="img", enabled=progress)

@@ -27,6 +27,24 @@ def dome():
                                      "penumbra"))
 
 
+def test_reference_image_by_blocks_is_the_per_pixel_rank(tmp_path) -> None:
+    """P in blocks of a zarr store's chunks (uneven at the edges) equals the rank computed on
+    the whole stack at once."""
+    import zarr
+
+    images = np.random.default_rng(3).random((7, 45, 38, 3), dtype=np.float32)
+    rank = int(round(0.9 * 6))
+    whole = np.sort(luminance(images), axis=0)[rank]
+    store = zarr.create_array(str(tmp_path / "images.zarr"), shape=images.shape,
+                              dtype="float32", chunks=(1, 16, 16, 3))
+    store[...] = images
+    np.testing.assert_array_equal(reference_image(images), whole)
+    np.testing.assert_array_equal(reference_image(store, rows_per_chunk=16, cols_per_chunk=16),
+                                  whole)
+    np.testing.assert_array_equal(reference_image(images, rows_per_chunk=10, cols_per_chunk=7),
+                                  whole)
+
+
 @pytest.fixture(scope="module")
 def dome_masks(dome):
     return highlight_masks(dome.images, reference_image(dome.images))
