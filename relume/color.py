@@ -1,4 +1,4 @@
-"""Colour: the sRGB transfer function and luminance.
+"""Colour: the sRGB transfer function, luminance, and tests over a pixel's channels.
 
 All arithmetic in relume happens on linear values (METHOD.md, "Data model"); these functions
 are the only places where encoded values are produced or consumed.
@@ -62,6 +62,17 @@ def luminance(images: np.ndarray) -> np.ndarray:
     if channels == 1:
         return images[..., 0].astype(np.float32)
     return images.mean(axis=-1, dtype=np.float32)
+
+
+def all_channels(test: np.ndarray) -> np.ndarray:
+    """``test.all(axis=-1)`` of a bool ``(..., C)`` array, computed channel by channel: numpy's
+    reduction over a short last axis is about six times slower (0.46 against 0.08 s on a
+    24 MP RGB image)."""
+    test = np.asarray(test, dtype=bool)
+    every = test[..., 0].copy()
+    for c in range(1, test.shape[-1]):
+        every &= test[..., c]
+    return every
 
 
 def srgb_encode_extended(values: np.ndarray) -> np.ndarray:

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from relume.color import all_channels
 from relume.config import DEFAULTS
 from relume.patches import NNF, candidate_centres, patchmatch, vote
 
@@ -120,7 +121,7 @@ def known_pixel_variance(image: np.ndarray, hole: np.ndarray) -> float:
     image = np.asarray(image, dtype=np.float32)
     if image.ndim == 2:
         image = image[..., None]
-    known = ~np.asarray(hole, dtype=bool) & np.isfinite(image).all(axis=-1)
+    known = ~np.asarray(hole, dtype=bool) & all_channels(np.isfinite(image))
     return float(image[known].var(axis=0).sum()) if known.any() else 0.0
 
 
@@ -148,7 +149,7 @@ def _check_inputs(image, hole, exemplars, exemplar_valid):
         sources.append(exemplars)
         valid.append(ev)
     sources = np.concatenate(sources)
-    valid = np.concatenate(valid) & np.isfinite(sources).all(axis=-1)
+    valid = np.concatenate(valid) & all_channels(np.isfinite(sources))
     return image, hole, sources, valid
 
 

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from relume.color import luminance
+from relume.color import all_channels, luminance
 from relume.config import DEFAULTS
 from relume.sphere import angle_between, neighbours, triangulate
 
@@ -145,7 +145,7 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
         image = np.asarray(images[i])
         mask = luminance(image) > threshold
         if saturation is not None:
-            mask |= np.all(image >= saturation, axis=-1)
+            mask |= all_channels(image >= saturation)
         out[i] = _box_dilate(mask, int(dilation))
         if max_area is not None:
             out[i] = _drop_large_components(out[i], max_area * height * width)

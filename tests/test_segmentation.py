@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from relume import synthetic
-from relume.color import luminance
+from relume.color import all_channels, luminance
 from relume.segmentation import (format_ring_report, grow_lit, highlight_masks, level_seeds,
                                  light_graph, pack_shadow_maps, reference_image,
                                  separate_highlight, shadow_maps, shadow_seeds,
@@ -25,6 +25,13 @@ def dome():
     return synthetic.render(scene, synthetic.dome_directions(120),
                             outputs=("images", "diffuse", "specular", "highlight", "cast_shadow",
                                      "penumbra"))
+
+
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_all_channels_is_numpys_all_over_the_last_axis(channels) -> None:
+    test = np.random.default_rng(channels).random((5, 9, channels)) > 0.3
+    np.testing.assert_array_equal(all_channels(test), test.all(axis=-1))
+    assert all_channels(test[0]).shape == (9,)
 
 
 def test_reference_image_by_blocks_is_the_per_pixel_rank(tmp_path) -> None:
