@@ -280,8 +280,13 @@ def make_gilded(spec: CaptureSpec, folder: Path) -> tuple[int, int]:
 # ---------------------------------------------------------------------------------------------
 
 class MemoryPeaks:
-    """Peak RSS of a process, of each of its descendants and of extra processes (the
-    workers of a ``LocalCluster``), and of all of them together, sampled on demand."""
+    """Peak RSS and PSS of a process, of each of its descendants and of extra processes (the
+    workers of a ``LocalCluster``), and of all of them together, sampled on demand.
+
+    RSS counts the pages a forked worker shares with its parent in both, so the sum of RSS
+    overstates what the processes hold together (on the 24 MP run by about 0.6 GB: parent 0.53,
+    workers 1.94 and 1.62 GB of RSS, but 0.32, 1.72 and 1.41 GB of PSS); PSS (proportional set
+    size, Linux's ``smaps_rollup``) splits each shared page among its sharers, so it adds up."""
 
     def __init__(self, pid: int, extra_pids: list[int]) -> None:
         import psutil
@@ -290,36 +295,52 @@ class MemoryPeaks:
         self.extra = [psutil.Process(p) for p in extra_pids]
         self.parent = 0
         self.workers: dict[int, int] = {}
-        self.total = 0
+        self.workers_pss: dict[int, int] = {}
+        self.total = self.total_pss = 0
         self.samples = 0
 
+    @staticmethod
+    def _sizes(process) -> tuple[int, int]:
+        """RSS and PSS of ``process`` (PSS as RSS where the system has no ``smaps``)."""
+        try:
+            full = process.memory_full_info()
+            return full.rss, getattr(full, "pss", full.rss)
+        except AttributeError:
+            rss = process.memory_info().rss
+            return rss, rss
+
     def sample(self) -> None:
-        """Read every process's RSS once."""
+        """Read every process's RSS and PSS once."""
         import psutil
 
         try:
-            parent = self.root.memory_info().rss
+            parent, parent_pss = self._sizes(self.root)
             children = self.root.children(recursive=True)
         except psutil.Error:
             return
-        total = parent
+        total, total_pss = parent, parent_pss
         for process in children + self.extra:
             try:
-                rss = process.memory_info().rss
+                rss, pss = self._sizes(process)
             except psutil.Error:
                 continue
             self.workers[process.pid] = max(self.workers.get(process.pid, 0), rss)
+            self.workers_pss[process.pid] = max(self.workers_pss.get(process.pid, 0), pss)
             total += rss
+            total_pss += pss
         self.parent = max(self.parent, parent)
         self.total = max(self.total, total)
+        self.total_pss = max(self.total_pss, total_pss)
         self.samples += 1
 
     def facts(self) -> dict:
         """The peaks in bytes."""
         return {"parent_peak_bytes": self.parent,
                 "largest_worker_peak_bytes": max(self.workers.values(), default=0),
-                "all_processes_peak_bytes": self.total, "workers_seen": len(self.workers),
-                "samples": self.samples}
+                "all_processes_peak_bytes": self.total,
+                "largest_worker_peak_pss_bytes": max(self.workers_pss.values(), default=0),
+                "all_processes_peak_pss_bytes": self.total_pss,
+                "workers_seen": len(self.workers), "samples": self.samples}
 
 
 def run_measured(command: list[str], log: Path, extra_pids: list[int]) -> dict:
@@ -633,7 +654,7 @@ def table_lines(results: dict) -> list[str]:
     """The markdown table of every row (``-`` where a row or a value is missing)."""
     header = ["row", "MP", "lights", "run", "context s/MP·light", "seg s/MP·light",
               "maps s/MP·edge", "synth s/MP·img", "total s", "parent GB", "largest worker GB",
-              "all GB", "output GB", "PSNR whole min/mean", "PSNR band min/mean", "commit"]
+              "all GB", "all GB (PSS)", "output GB", "PSNR whole min/mean", "PSNR band min/mean", "commit"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, row in ROWS.items():
         result = results.get(name)
@@ -651,11 +672,18 @@ def table_lines(results: dict) -> list[str]:
                  _stage_cell(result, "maps"), _stage_cell(result, "synthesis"),
                  _cell(result["wall_seconds"]),
                  _cell(result["parent_peak_bytes"] / GIB), _cell(result["largest_worker_peak_bytes"] / GIB),
-                 _cell(result["all_processes_peak_bytes"] / GIB), _cell(result["output_bytes"] / GIB),
+                 _cell(result["all_processes_peak_bytes"] / GIB), _pss_cell(result),
+                 _cell(result["output_bytes"] / GIB),
                  _psnr_cell(comparison, "whole"), _psnr_cell(comparison, "band"),
                  result["commit"][:10]]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
+
+
+def _pss_cell(result: dict) -> str:
+    """All processes' peak PSS in GiB (rows measured before it was sampled: ``-``)."""
+    value = result.get("all_processes_peak_pss_bytes")
+    return "-" if value is None else _cell(value / GIB)
 
 
 def _psnr_cell(comparison: dict, where: str) -> str:
@@ -678,6 +706,7 @@ def target_lines(results: dict) -> list[str]:
         value = result["per_unit"]["segmentation"]
         lines.append(f"segmentation of {name}: {value:.3g} s per MP and light (target <= "
                      f"{limit:g}) {'ok' if value <= limit else 'MISSED'}")
+    lines += memory_lines(results.get("analytic-24mp-w2"))
     comparison = (results.get("tiled-vs-untiled-1mp") or {}).get("comparison")
     if comparison:
         low = min(comparison["psnr_whole_min"], comparison["psnr_band_min"])
@@ -690,6 +719,25 @@ def target_lines(results: dict) -> list[str]:
         lines.append(f"note: the rows were measured on {len(commits)} commits: "
                      f"{', '.join(sorted(c[:10] for c in commits))}")
     return lines
+
+
+def memory_lines(result: dict | None) -> list[str]:
+    """The issue's memory targets of the 24 MP run, in GB (10^9 bytes): every process <= 2 GB
+    and all of them together <= 4 GB (by RSS, and by PSS where it was sampled)."""
+    if not _ok(result):
+        return []
+    largest = max(result["parent_peak_bytes"], result["largest_worker_peak_bytes"]) / 1e9
+    total = result["all_processes_peak_bytes"] / 1e9
+    line = (f"memory of analytic-24mp-w2: largest process {largest:.2f} GB RSS (target <= 2) "
+            f"{'ok' if largest <= 2 else 'MISSED'}; all processes {total:.2f} GB RSS")
+    if "all_processes_peak_pss_bytes" in result:
+        worker_pss = result["largest_worker_peak_pss_bytes"] / 1e9
+        total_pss = result["all_processes_peak_pss_bytes"] / 1e9
+        line += (f", {total_pss:.2f} GB PSS (target <= 4) {'ok' if total_pss <= 4 else 'MISSED'}"
+                 f"; largest worker {worker_pss:.2f} GB PSS")
+    else:
+        line += f" (target <= 4) {'ok' if total <= 4 else 'MISSED'}"
+    return [line]
 
 
 def scaling_lines(results: dict) -> list[str]:
