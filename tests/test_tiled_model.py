@@ -53,6 +53,23 @@ def model_folder(wide_field, config, tmp_path_factory) -> Path:
     return folder
 
 
+@pytest.fixture
+def tile_reads(monkeypatch) -> list[int]:
+    """The index of every tile read from a tiled model folder from now on, in order
+    (``relume.tiled_model.read_tile_model`` counted)."""
+    from relume import tiled_model
+
+    reads = []
+    read = tiled_model.read_tile_model
+
+    def counting_read(folder, tile, *args, **kwargs):
+        reads.append(tile.index)
+        return read(folder, tile, *args, **kwargs)
+
+    monkeypatch.setattr(tiled_model, "read_tile_model", counting_read)
+    return reads
+
+
 def test_a_tiled_fit_writes_one_state_per_tile_and_the_images_once(model_folder,
                                                                     wide_field) -> None:
     manifest = json.loads((model_folder / "model.json").read_text())
@@ -103,27 +120,18 @@ def test_tiles_on_worker_processes_give_the_same_image(model_folder, monkeypatch
         np.testing.assert_array_equal(model.render(np.stack([QUERY, QUERY]))[1], serial)
 
 
-def test_a_sweep_in_blocks_reads_each_tile_once_per_block(model_folder,
+def test_a_sweep_in_blocks_reads_each_tile_once_per_block(model_folder, tile_reads,
                                                          monkeypatch) -> None:
-    from relume import tiled_model
     from relume.sweep import circle_directions, render_sweep
 
-    reads = []
-    read = tiled_model.read_tile_model
-
-    def counting_read(folder, tile, *args, **kwargs):
-        reads.append(tile.index)
-        return read(folder, tile, *args, **kwargs)
-
-    monkeypatch.setattr(tiled_model, "read_tile_model", counting_read)
     monkeypatch.setattr(TiledSuperresModel, "tiles_cached", lambda self: 1)  # not all held
     model = load_model(model_folder, executor=SerialExecutor())
     directions = circle_directions(40.0, 8)
     one_by_one = render_sweep({"superres": model}, directions)
-    assert len(reads) == 8 * 4                            # every tile for every frame
-    reads.clear()
+    assert len(tile_reads) == 8 * 4                       # every tile for every frame
+    tile_reads.clear()
     in_blocks = render_sweep({"superres": model}, directions, frames_at_once=4)
-    assert sorted(reads) == sorted(2 * [0, 1, 2, 3])      # every tile once per block
+    assert sorted(tile_reads) == sorted(2 * [0, 1, 2, 3])  # every tile once per block
     np.testing.assert_array_equal(in_blocks, one_by_one)
 
 
@@ -149,19 +157,11 @@ def test_an_openlime_export_of_a_tiled_model_is_that_of_the_dense_field_relit(
 
 
 def test_an_export_reads_each_tile_once_and_samples_what_rendering_gives(model_folder,
-                                                                          monkeypatch) -> None:
+                                                                          tile_reads) -> None:
     """The export's node values are rendered tile-major (every direction of a tile at once):
     each tile is read once, not once per block of directions, and the values are those of
     the stitched renderings (the least-squares fit per tile within float rounding)."""
-    from relume import tiled_model
     from relume.export.sampling import node_values
-
-    reads = []
-    read = tiled_model.read_tile_model
-
-    def counting_read(folder, tile, *args, **kwargs):
-        reads.append(tile.index)
-        return read(folder, tile, *args, **kwargs)
 
     class RenderOnly:
         """The model seen only through ``render`` (so rendered call by call)."""
@@ -172,15 +172,14 @@ def test_an_export_reads_each_tile_once_and_samples_what_rendering_gives(model_f
         def render(self, directions):
             return self.model.render(directions)
 
-    monkeypatch.setattr(tiled_model, "read_tile_model", counting_read)
     model = load_model(model_folder, executor=SerialExecutor())
     lights = model.measured_directions
     for fit in ("sample", "least_squares"):
-        reads.clear()
+        tile_reads.clear()
         where, values = node_values(model, 4, lights, fit=fit)
-        assert sorted(reads) == [0, 1, 2, 3], fit
+        assert sorted(tile_reads) == [0, 1, 2, 3], fit
         same_where, stitched = node_values(RenderOnly(model), 4, lights, fit=fit)
-        assert len(reads) > 8                         # per block of directions, every tile
+        assert len(tile_reads) > 8                    # per block of directions, every tile
         np.testing.assert_array_equal(where, same_where)
         assert values.shape == (16, 64, 256, 3) and values.std() > 0.01
         if fit == "sample":
@@ -190,23 +189,14 @@ def test_an_export_reads_each_tile_once_and_samples_what_rendering_gives(model_f
 
 
 def test_an_exports_normals_are_estimated_tile_by_tile(model_folder, wide_field,
-                                                     monkeypatch) -> None:
+                                                     tile_reads) -> None:
     """``normals.jpg`` of a tiled model's export: photometric stereo on each tile's crop, read
     one tile at a time, close to the whole image's estimate (the labels' highlight components
     see the crop)."""
-    from relume import tiled_model
     from relume.normals import estimate_normals, unit_normals
 
-    reads = []
-    read = tiled_model.read_tile_model
-
-    def counting_read(folder, tile, *args, **kwargs):
-        reads.append(tile.index)
-        return read(folder, tile, *args, **kwargs)
-
-    monkeypatch.setattr(tiled_model, "read_tile_model", counting_read)
     tiled = unit_normals(load_model(model_folder, executor=SerialExecutor()))
-    assert sorted(reads) == [0, 1, 2, 3]
+    assert sorted(tile_reads) == [0, 1, 2, 3]
     whole = estimate_normals(wide_field)[0].normals
     assert tiled.shape == whole.shape == (64, 256, 3)
     np.testing.assert_allclose(np.linalg.norm(tiled, axis=-1), 1.0, atol=1e-5)
