@@ -180,12 +180,9 @@ def float16_error(images: np.ndarray, headroom: float = 1.0) -> tuple[float, flo
 
 
 def _image_parts(shape: tuple, rows: int = FLOAT16_CHECK_ROWS) -> Iterator[tuple]:
-    """Index tuples that cover a stack of ``shape`` one image and ``rows`` rows at a time
-    (the check's temporaries are about eight times the part it reads; a whole 24 MP image at
-    once held 1.7 GB)."""
-    if len(shape) < 3:                                     # a stack of single values
-        yield from ((index,) for index in range(shape[0]))
-        return
+    """Index tuples that cover a stack of ``shape`` (two axes or more) one image and ``rows``
+    rows at a time (the check's temporaries are about eight times the part it reads; a whole
+    24 MP image at once held 1.7 GB)."""
     for index in range(shape[0]):
         for start in range(0, shape[1], rows):
             yield index, slice(start, start + rows)
