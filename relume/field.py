@@ -140,6 +140,16 @@ class StoredImages:
             stack[row] = self._image(int(light))
         return stack.reshape(lights.shape + self.shape[1:])
 
+    def window(self, rows: slice, cols: slice) -> "StoredImages":
+        """The stack of the pixels ``[rows, cols]`` of these images (slices with explicit
+        bounds, relative to this stack), still read as needed; the images read so far are
+        kept, cut to the window."""
+        top, left = self.crop[0].start, self.crop[1].start
+        out = StoredImages(self.array, (slice(top + rows.start, top + rows.stop),
+                                        slice(left + cols.start, left + cols.stop)))
+        out._read = {light: image[rows, cols] for light, image in self._read.items()}
+        return out
+
     def _image(self, light: int) -> np.ndarray:
         if not -self.shape[0] <= light < self.shape[0]:
             raise IndexError(f"light {light} out of range for {self.shape[0]} images")

@@ -50,6 +50,7 @@ than one spatial tile is fitted tile by tile instead (``relume fit``; ``format_v
 
 from __future__ import annotations
 
+import copy
 import json
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -194,7 +195,7 @@ class SuperresModel(RelightingModel):
         with open_executor(self.executor, self.config.execution) as executor:
             seg = segment_field(field, self.config, progress=progress, executor=executor)
             maps = upsample_segmentation(field, seg, self.config, executor=executor,
-                                         progress=progress)
+                                         progress=progress, release_highlights=True)
         return self.set_fitted(field, seg.diffuse, maps,
                                mixer=fit_superres_mixer(field, self.config, guided))
 
@@ -261,6 +262,34 @@ class SuperresModel(RelightingModel):
             else:
                 self._sbar_measured = _measured_sbar(self.maps, self.config)
         return self._sbar_measured
+
+    @property
+    def pixelwise(self) -> bool:
+        """Whether each pixel of a synthesised image depends on that pixel's fitted state
+        alone: paper section 6 without the priors of 6.2 (their patch windows reach around
+        the pixel) and without the mixer of issue 13 (its predictors are fitted over the
+        model's pixels). Then :meth:`window` gives the same numbers over fewer pixels."""
+        return not self.config.priors.enabled and self.mixer is None
+
+    def window(self, rows: slice, cols: slice) -> "SuperresModel":
+        """The model of the pixels ``[rows, cols]`` alone (slices with explicit bounds): it
+        synthesises and renders there the same numbers as this model, in the time of the
+        window's pixels -- a spatial tile's core without its halo (:mod:`relume.tiling`).
+        Needs a :attr:`pixelwise` model; its cache starts empty."""
+        self._fitted()
+        if not self.pixelwise:
+            raise ModelError("a window of a superres model needs one that synthesises every "
+                             "pixel from its own state (no priors, no mixer)")
+        other = copy.copy(self)
+        other.images = _window_of(self.images, rows, cols)
+        other.diffuse = _window_of(self.diffuse, rows, cols, contiguous=True)
+        other.maps = self.maps.window(rows, cols)
+        top, left = self.origin or (0, 0)
+        other.origin = (top + rows.start, left + cols.start)
+        other._sbar_measured = None
+        other._cache = OrderedDict()
+        other.shares = {}
+        return other
 
     def _fitted(self) -> None:
         if self.maps is None:
@@ -557,6 +586,16 @@ def fit_superres_mixer(field: ReflectanceField, config: Config, guided=None):
     from relume.mixing import fit_mixer
 
     return fit_mixer(field, config, guided=guided)
+
+
+def _window_of(stack, rows: slice, cols: slice, contiguous: bool = False):
+    """Pixels ``[rows, cols]`` of an (n, H, W, C) stack: a view of an array (a ``contiguous``
+    copy for the SH fit, which reads the stack flat), or still read as needed for a
+    :class:`relume.field.StoredImages`."""
+    if isinstance(stack, StoredImages):
+        return stack.window(rows, cols)
+    window = stack[:, rows, cols]
+    return np.ascontiguousarray(window) if contiguous else window
 
 
 def _weighted_corners(corners: np.ndarray, weights: np.ndarray) -> list[int]:

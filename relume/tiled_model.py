@@ -251,7 +251,7 @@ class TiledSuperresModel(RelightingModel):
         if len(self.tiles) != tiling["tiles"]:
             raise ModelError(f"{self.path}: model.json names {tiling['tiles']} tiles, its "
                              f"grid has {len(self.tiles)}; refit the model with 'relume fit'")
-        self._tiles: OrderedDict[int, object] = OrderedDict()
+        self._tiles: OrderedDict[tuple[int, bool], tuple] = OrderedDict()
 
     # --- the base class's interface --------------------------------------------------------
 
@@ -295,10 +295,10 @@ class TiledSuperresModel(RelightingModel):
     def _per_tile(self, method: str, argument: np.ndarray, shape: tuple) -> np.ndarray:
         """``method(argument)`` of every tile's model, its core written into an array of
         ``shape`` (the image axes the last three, or the last two and a channel axis)."""
-        return self.map_tiles(TileCall(method, argument), shape)
+        return self.map_tiles(TileCall(method, argument), shape, pixelwise=True)
 
     def map_tiles(self, function, shape: tuple, progress: bool = False,
-                  desc: str = "tiles") -> np.ndarray:
+                  desc: str = "tiles", pixelwise: bool = False) -> np.ndarray:
         """``function(tile_model)`` for every tile, the cores of its results stitched into one
         float32 array of ``shape`` (its last three axes the image's rows, columns and
         channels; ``function`` returns the same leading axes over the tile's crop).
@@ -309,9 +309,13 @@ class TiledSuperresModel(RelightingModel):
         :meth:`render`. ``function`` must be picklable (a module-level function, a
         :func:`functools.partial` of one, or a :class:`TileCall`) and must treat every
         pixel independently of the others, so that the stitched cores are what one model of
-        the whole image would give. A model of more tiles than ``execution.cache_tiles``
-        runs them on the executor; ``progress`` counts the tiles (a bar on a terminal, else log
-        lines naming the stage ``desc``)."""
+        the whole image would give. ``pixelwise``: its result at a pixel does not depend on
+        the other pixels of the model it is given at all (a render, the export's samples), so
+        a tile model that synthesises each pixel from its own state
+        (:attr:`relume.model.SuperresModel.pixelwise`) is cut to its core first
+        (:func:`core_model`) and no halo is synthesised. A model of more tiles than
+        ``execution.cache_tiles`` runs them on the executor; ``progress`` counts the tiles (a
+        bar on a terminal, else log lines naming the stage ``desc``)."""
         from relume.executor import counted
         from relume.progress import progress as progress_of
 
@@ -321,12 +325,12 @@ class TiledSuperresModel(RelightingModel):
         with bar:
             if len(self.tiles) <= self.tiles_cached():
                 for tile in self.tiles:
-                    out[spatial + tile.core] = function(self.tile_model(tile.index))[
-                        spatial + tile.inner]
+                    model, window = self._cached_model(tile, pixelwise)
+                    out[spatial + tile.core] = function(model)[spatial + window]
                     bar.update()
                 return out
             inputs = {"folder": str(self.path), "manifest": self.manifest,
-                      "config": self.config, "function": function}
+                      "config": self.config, "function": function, "pixelwise": pixelwise}
             with open_executor(self.executor, self.config.execution) as executor:
                 cores = counted(executor.map(_tile_core, self.tiles, inputs, 1), bar)
                 for core, tile in zip(cores, self.tiles):
@@ -342,15 +346,19 @@ class TiledSuperresModel(RelightingModel):
 
     def tile_model(self, index: int):
         """The :class:`relume.model.SuperresModel` of tile ``index``'s crop (cached)."""
-        if index in self._tiles:
-            self._tiles.move_to_end(index)
-            return self._tiles[index]
-        model = read_tile_model(self.path, self.tiles[index], self.config, self.executor,
-                                self.manifest)
-        self._tiles[index] = model
-        while len(self._tiles) > self.tiles_cached():
-            self._tiles.popitem(last=False)
-        return model
+        return self._cached_model(self.tiles[index], False)[0]
+
+    def _cached_model(self, tile: Tile, pixelwise: bool):
+        """:func:`core_model` of ``tile``'s model, kept in the cache of tile models (by tile
+        and by whether it was cut to its core)."""
+        key = (tile.index, pixelwise)
+        if key not in self._tiles:
+            model = read_tile_model(self.path, tile, self.config, self.executor, self.manifest)
+            self._tiles[key] = core_model(model, tile, pixelwise)
+            while len(self._tiles) > self.tiles_cached():
+                self._tiles.popitem(last=False)
+        self._tiles.move_to_end(key)
+        return self._tiles[key]
 
     def measured_field(self) -> ReflectanceField:
         """The measured capture, its images left in the model's store (a lazy array)."""
@@ -394,9 +402,21 @@ def _tile_core(tile: Tile, inputs: dict) -> np.ndarray:
 
     model = read_tile_model(Path(inputs["folder"]), tile, inputs["config"], SerialExecutor(),
                             inputs["manifest"])
+    model, window = core_model(model, tile, inputs["pixelwise"])
     result = inputs["function"](model)
     spatial = (slice(None),) * (result.ndim - 3)
-    return np.ascontiguousarray(result[spatial + tile.inner])
+    return np.ascontiguousarray(result[spatial + window])
+
+
+def core_model(model, tile: Tile, pixelwise: bool):
+    """``(model, window)``: a tile's crop ``model`` and where the tile's core lies in what it
+    gives; cut to the core (:meth:`relume.model.SuperresModel.window`, the window then its
+    whole) when the caller's function and the model treat each pixel alone (``pixelwise``
+    and :attr:`~relume.model.SuperresModel.pixelwise`), so that its halo is not
+    synthesised."""
+    if pixelwise and model.pixelwise:
+        return model.window(*tile.inner), (slice(None), slice(None))
+    return model, tile.inner
 
 
 def disk_estimate_of(shape: tuple[int, int, int, int], config: Config) -> tuple[int, str]:

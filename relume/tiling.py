@@ -345,7 +345,7 @@ def fit_tile(tile: Tile, inputs: dict):
     seg = segment_field(field, config, executor=serial, context=inputs["context"].crop(rows, cols))
     seconds["segmentation"] = time.perf_counter() - start
     start = time.perf_counter()
-    maps = upsample_segmentation(field, seg, config, executor=serial)
+    maps = upsample_segmentation(field, seg, config, executor=serial, release_highlights=True)
     seconds["maps"] = time.perf_counter() - start
     start = time.perf_counter()
     mixer = fit_superres_mixer(field, config)
@@ -358,14 +358,18 @@ def fit_tile(tile: Tile, inputs: dict):
 
 def synthesise_tile(model, tile: Tile, dense: str | Path) -> tuple[float, float]:
     """Write the cores of every dense image of one tile's ``model`` into the dense store
-    (the measured images copied, the others synthesised, paper section 6). Returns the mean
-    shares of extrapolated and regularised pixels over the synthesised images."""
+    (the measured images copied, the others synthesised, paper section 6; only the core's
+    pixels when the model synthesises each pixel from its own state,
+    :func:`relume.tiled_model.core_model`). Returns the mean shares of extrapolated and
+    regularised pixels over the synthesised images."""
     import zarr
 
     from relume.model import synthesise_direction
 
+    from relume.tiled_model import core_model
+
     images = zarr.open_group(str(dense), mode="r+")["images"]
-    inner = tile.inner
+    model, inner = core_model(model, tile, pixelwise=True)
     for k in range(model.n_measured):
         images[(k,) + tile.core] = model.images[k][inner]
     synthesis = model.synthesis_inputs()

@@ -83,6 +83,21 @@ class SparseLayers:
         """Memory held by the stored pixels."""
         return sum(a.nbytes + b.nbytes for a, b in zip(self.indices, self.values))
 
+    def window(self, rows: slice, cols: slice) -> "SparseLayers":
+        """The layers of the pixels ``[rows, cols]`` (slices with explicit bounds), each
+        layer's pixels in the same order."""
+        h, w, c = self.shape
+        window_rows, window_cols = rows.stop - rows.start, cols.stop - cols.start
+        out = SparseLayers((window_rows, window_cols, c))
+        for index, values in zip(self.indices, self.values):
+            row, col = np.divmod(index, w)
+            inside = (row >= rows.start) & (row < rows.stop) & (col >= cols.start) & \
+                (col < cols.stop)
+            out.indices.append(((row[inside] - rows.start) * window_cols
+                                + (col[inside] - cols.start)).astype(np.int32))
+            out.values.append(values[inside])
+        return out
+
 
 @dataclass
 class EdgeReport:
@@ -156,6 +171,20 @@ class UpsampledMaps:
         h, w = self.image_shape[:2]
         packed = self.lit_packed if indices is None else self.lit_packed[np.asarray(indices)]
         return unpack_shadow_maps(packed, (len(packed), h, w))
+
+    def window(self, rows: slice, cols: slice) -> "UpsampledMaps":
+        """The maps of the pixels ``[rows, cols]`` alone (slices with explicit bounds): the
+        same directions, triangles and reports, every per-pixel map cut to the window."""
+        size = (rows.stop - rows.start, cols.stop - cols.start)
+        count, step = len(self.lit_packed), 32       # maps unpacked at a time
+        packed = np.concatenate(
+            [pack_shadow_maps(self.lit_all(np.arange(first, min(first + step, count)))
+                              [:, rows, cols])[0] for first in range(0, count, step)])
+        cut = [None if trust is None else np.ascontiguousarray(trust[rows, cols])
+               for trust in (self.flow_trust, self.shadow_trust)]
+        return UpsampledMaps(self.directions, self.level, self.parents, packed,
+                             self.highlight.window(rows, cols), size + self.image_shape[2:],
+                             self.triangle, self.weights, list(self.reports), *cut)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -259,8 +288,8 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
 
 
 def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
-                          executor: Executor | None = None, progress: bool = False
-                          ) -> UpsampledMaps:
+                          executor: Executor | None = None, progress: bool = False,
+                          release_highlights: bool = False) -> UpsampledMaps:
     """Paper section 5 on a segmented field, with the trust maps measured on the capture.
 
     The flow-trust map of the highlight layers (when ``config.flow.trust_check``;
@@ -276,6 +305,9 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
         ``synthesis`` sections.
     executor : :class:`relume.executor.Executor` running the tasks (serial when None).
     progress : bool, show a progress bar per level.
+    release_highlights : bool, set ``seg.highlight`` to None once the maps hold the highlight
+        layers sparse, before the shadow validation (a spatial tile's dense ``H`` is 0.3 GiB
+        of a 640 x 640, 60-light crop).
 
     Returns
     -------
@@ -302,6 +334,8 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
                          full_sphere=field.full_sphere, flow_params=flow,
                          levelset_params=level_sets, executor=executor, progress=progress,
                          flow_trust=trust)
+    if release_highlights:
+        seg.highlight = None
     if synthesis.sharp_shadow_check:
         sbar = measured_blurred_shadows(maps, neighbours=synthesis.shadow_blur_neighbours)
         maps.shadow_trust = sharp_shadow_trust(

@@ -171,3 +171,20 @@ def test_guided_at_the_query_direction_is_a_switch_equal_at_dense_directions(mod
     dense = model.directions[model.n_measured:model.n_measured + 3]
     np.testing.assert_allclose(at_query.render(dense), model.render(dense), atol=1e-5)
     assert np.abs(at_query.render(queries) - model.render(queries)).max() > 1e-4
+
+
+def test_a_window_of_a_pixelwise_model_synthesises_the_same_numbers(capture, queries) -> None:
+    config = CONFIG.with_overrides({"priors.enabled": False, "mixing.superres": False})
+    full = relume.fit(capture, "superres", config=config)
+    rows, cols = slice(6, 23), slice(9, 31)
+    part = full.window(rows, cols)
+    assert part.shape == (17, 22, 3) and full.shape == (30, 40, 3)
+    dense = range(full.n_measured, full.k)
+    for k, image in part.iter_dense_images(dense):
+        np.testing.assert_array_equal(image, full.dense_images([k])[k][rows, cols])
+    extrapolated = [part.shares[k][0] for k in dense]
+    assert max(extrapolated) > 0.05     # the SH fit ran inside the window
+    np.testing.assert_array_equal(part.render(queries), full.render(queries)[:, rows, cols])
+    assert part.origin == (6, 9)
+    with pytest.raises(ModelError, match="no priors, no mixer"):
+        relume.fit(capture, "superres", config=CONFIG).window(rows, cols)

@@ -17,7 +17,7 @@ from relume.capture import load_zarr
 from relume.config import Config
 from relume.errors import ModelError
 from relume.executor import ProcessExecutor, SerialExecutor
-from relume.model import LIT_MAPS_PER_CHUNK, MODEL_FORMAT_VERSION, load_model
+from relume.model import LIT_MAPS_PER_CHUNK, MODEL_FORMAT_VERSION, SuperresModel, load_model
 from relume.pipeline import upsample, upsample_model
 from relume.synthetic import default_scene, dome_directions, render_field
 from relume.tiled_model import TiledSuperresModel, fit_tiled
@@ -109,6 +109,35 @@ def test_point_disc_and_environment_lights_equal_the_dense_field_relit(model_fol
                                relight.render_envmap(linear, envmap), rtol=1e-4, atol=1e-4)
     below = model.render([0.6, 0.0, -0.8])
     assert below.shape == model.shape and not below.any()          # a dome sees nothing there
+
+
+def test_a_frame_synthesises_only_the_tiles_cores_with_the_crops_numbers(model_folder,
+                                                                         monkeypatch) -> None:
+    model = load_model(model_folder)
+    near = model.directions[model.n_measured + 2] + [0.02, -0.01, 0.0]   # synthesised corners
+    query = near / np.linalg.norm(near)
+    crops = [model.tile_model(tile.index) for tile in model.tiles]
+    expected = np.zeros(model.shape, np.float32)
+    for tile, crop in zip(model.tiles, crops):
+        assert crop.pixelwise                     # no priors, no mixer
+        expected[tile.core] = crop.render(query)[tile.inner]
+    synthesised = []
+    synthesise = SuperresModel._synthesise
+
+    def recording(self, batch, executor):
+        synthesised.append(self.shape)
+        return synthesise(self, batch, executor)
+
+    monkeypatch.setattr(SuperresModel, "_synthesise", recording)
+    cores = {tuple(s.stop - s.start for s in tile.core) + (3,) for tile in model.tiles}
+    assert cores == {(64, 64, 3)}
+    for held, executor in ((len(model.tiles), None), (1, SerialExecutor())):
+        # every tile's model held in this process, then each read by a task of the executor
+        monkeypatch.setattr(TiledSuperresModel, "tiles_cached", lambda self: held)
+        synthesised.clear()
+        frame = load_model(model_folder, executor=executor).render(query)
+        np.testing.assert_array_equal(frame, expected)
+        assert synthesised and set(synthesised) == cores      # no halo synthesised
 
 
 def test_tiles_on_worker_processes_give_the_same_image(model_folder, monkeypatch) -> None:

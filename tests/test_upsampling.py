@@ -23,6 +23,40 @@ def test_sparse_layers_round_trip() -> None:
     assert layers.nbytes < images.nbytes
 
 
+def test_a_window_of_the_layers_and_maps_is_their_pixels_there(scene_maps) -> None:
+    _, directions, truth = scene_maps
+    maps = upsample_maps(directions, truth.lit, truth.specular, levels=1)
+    maps.shadow_trust = np.random.default_rng(2).random(maps.image_shape[:2]).astype(np.float32)
+    rows, cols = slice(5, 40), slice(17, 58)
+    part = maps.window(rows, cols)
+    assert part.image_shape == (35, 41, 3) and part.flow_trust is None
+    np.testing.assert_array_equal(part.lit_all(), maps.lit_all()[:, rows, cols])
+    np.testing.assert_array_equal(part.shadow_trust, maps.shadow_trust[rows, cols])
+    assert len(part.highlight) == len(maps.highlight) == len(maps.directions)
+    for k in range(len(maps.directions)):
+        np.testing.assert_array_equal(part.highlight[k], maps.highlight[k][rows, cols])
+    assert sum(len(i) for i in part.highlight.indices) > 0        # highlights inside it
+    np.testing.assert_array_equal(part.triangle, maps.triangle)
+
+
+def test_the_dense_highlight_layers_can_be_released_once_the_maps_hold_them() -> None:
+    from relume.config import DEFAULTS
+    from relume.segmentation import segment_field
+    from relume.synthetic import render_field
+
+    field = render_field(default_scene(width=40, height=30), dome_directions(16))
+    config = DEFAULTS.with_overrides({"levels": 1})
+    seg = segment_field(field, config)
+    kept = up.upsample_segmentation(field, seg, config)
+    assert seg.highlight is not None
+    released = up.upsample_segmentation(field, seg, config, release_highlights=True)
+    assert seg.highlight is None
+    np.testing.assert_array_equal(released.lit_packed, kept.lit_packed)
+    np.testing.assert_array_equal(released.shadow_trust, kept.shadow_trust)
+    for k in range(len(kept.directions)):
+        np.testing.assert_array_equal(released.highlight[k], kept.highlight[k])
+
+
 def test_two_levels_take_230_directions_to_about_3500_and_every_one_has_maps() -> None:
     directions = dome_directions(230)
     lit = np.ones((230, 12, 16), bool)

@@ -227,7 +227,7 @@ def node_values(model, resolution: int, lights: np.ndarray, fit: str = "least_sq
         # state and synthesising its dense images once (every step below is per pixel)
         h, w, _ = model.shape
         return where, model.map_tiles(fit_nodes, (len(where), h, w, 3), progress=progress,
-                                      desc="sampling")
+                                      desc="sampling", pixelwise=True)
     return where, fit_nodes(model, progress=progress)
 
 
