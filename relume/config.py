@@ -394,12 +394,14 @@ class LevelSetConfig(Section):
     ----------
     presmooth_sigma : Gaussian smoothing (px) of the binary masks before the evolution (1;
         the evolution needs a gradient across the mask edges).
-    dt : explicit time step (0.5; capped by :func:`relume.levelset.stable_dt` at
-        ``dt max|grad| <= 0.5``, just below the measured stability limit 0.54; see
-        docs/decisions.md, "level-set time step").
+    dt : explicit time step (1.0; capped by :func:`relume.levelset.stable_dt` at
+        ``dt max|grad| <= 0.5``, just below the measured stability limit 0.54, which at
+        ``presmooth_sigma = 1`` allows 1.39; see docs/decisions.md, "level-set time step").
     tolerance : stop when the mean ``|u - v|`` over the evolving pixels is below it (1e-3).
-    max_iterations : hard limit on the time steps (count; 300, about twice the ~140 a 10 px
-        move takes at ``dt = 0.5``).
+    max_iterations : hard limit on the time steps (count; 150, twice the 75 in which a disc
+        moving 9 px converges at ``dt = 1``). On real captures this cap is what stops the blend, so
+        ``dt * max_iterations`` (150) is the evolution time that decides the result: the
+        former ``dt = 0.5`` with 300 steps evolves as long, in twice the steps.
     min_decrease : stop when the mean ``|u - v|`` decreases by less than this relative amount
         in one step (1e-5: it stopped decreasing).
     shrink_limit : a shadow whose blended area is below this share of the mean of its two
@@ -413,9 +415,9 @@ class LevelSetConfig(Section):
     key: ClassVar[str] = "level_sets"
 
     presmooth_sigma: float = setting(1.0, 0.0)
-    dt: float = setting(0.5, 0.0, low_open=True)
+    dt: float = setting(1.0, 0.0, low_open=True)
     tolerance: float = setting(1e-3, 0.0, low_open=True)
-    max_iterations: int = setting(300, 0)
+    max_iterations: int = setting(150, 0)
     min_decrease: float = setting(1e-5, 0.0, 1.0)
     shrink_limit: float = setting(0.5, 0.0, 1.0)
     min_component_area: int = setting(8, 0)

@@ -22,26 +22,29 @@ As in the paper (section 5.2), the gradient uses **central differences** instead
 up-wind scheme; time stepping is explicit Euler. Implementation choices, each measured in
 ``tests/test_levelset.py``:
 
-* ``dt = 0.5`` (default). Explicit Euler with central differences is only conditionally
+* ``dt = 1`` (default). Explicit Euler with central differences is only conditionally
   stable here: on discs moving 9 px it stayed bounded with a monotonically decreasing
   ``mean |u - v|`` (and the same blend as ``dt = 0.1``) whenever ``dt * max |grad u| <= 0.54``,
   for pre-smoothing sigma 0, 0.5, 1 and 2, and blew up (values far outside [0, 1]) from
   products of 0.72-1.15 on. With sigma = 1 (``max |grad| = 0.36``) that is stable up to
   ``dt = 1.5`` (0.54 / 0.36) and unstable at 2, matching METHOD.md's "stable up to dt ~1".
   :func:`stable_dt` caps any requested ``dt`` at ``STABILITY_LIMIT / max |grad|`` (0.5, so
-  ``dt <= 1.39`` at sigma = 1) so sharper inputs stay stable too; the default ``dt = 0.5``
-  keeps a factor of about 3 below the cap at a cost of ~130 steps for a 9 px move (a few ms).
-  No clamping, narrow band or speed normalisation was necessary (docs/decisions.md,
-  "level-set time step").
+  ``dt <= 1.39`` at sigma = 1) so sharper inputs stay stable too; ``dt = 1`` (a product of
+  0.36) converges on a disc moving 9 px in 75 steps (0.5 took 132). Until issue 14 it was 0.5
+  with a cap of 300 steps: ``dt = 1`` with 150 evolves as long in half the steps, which moves
+  the re-quantised blend in 1.2 % of the evolving pixels (0.5 against 0.25 moves 0.3 %) and
+  no benchmark figure by more than 0.02 dB (docs/decisions.md, "level-set time step"). No
+  clamping, narrow band or speed normalisation was necessary.
 * Stopping is a convergence test, not a fixed count: the mean ``|u - v|`` over the pixels where
   the smoothed inputs differ falls below ``tolerance``, or stops decreasing (relative decrease
-  below ``min_decrease`` in one step), or ``max_iterations`` (300) is reached. The fronts meet
+  below ``min_decrease`` in one step), or ``max_iterations`` (150) is reached. The fronts meet
   long before ``mean |u - v|`` reaches the tolerance (the rest is a slow asymptotic approach in
   flat regions, where ``|grad u|`` is small), so the cap costs nothing: on the 453x211,
   230-light analytic capture (169 edges; 4 % of them ran into the former cap of 2000 and took
-  24 % of the time) the re-quantised blend after 300 steps differs from the one after 2000 in
-  no pixel, after 100 steps in at most 0.09 % of the pixels where the maps differ, and the
-  level sets take 40 % less time. 300 steps move a front by 75-150 px.
+  24 % of the time) the re-quantised blend after 300 steps (of ``dt = 0.5``) differs from
+  the one after 2000 in no pixel, after 100 steps in at most 0.09 % of the pixels where the
+  maps differ, and the level sets take 40 % less time. 150 steps of ``dt = 1`` move a front
+  by 75-150 px.
 * Only the bounding box of the differing pixels, plus the smoothing support, is evolved,
   and within it only the pixels where the smoothed maps differ are visited (elsewhere
   both time derivatives are zero for ever): the same numbers as a sweep of the whole box, in
@@ -227,7 +230,7 @@ def stable_dt(u: np.ndarray, v: np.ndarray, dt: float = _BLEND.dt,
     stayed bounded and monotone for ``dt * max|grad u| <= 0.54`` at every pre-smoothing
     sigma in {0, 0.5, 1, 2}, and blew up first at products between 0.72 and 1.15; the cap at
     0.5 keeps every tested case in the stable range. For sigma = 1 (``max |grad| = 0.36``) it
-    allows ``dt <= 0.5 / 0.36 = 1.39``, so the default ``dt = 0.5`` is unaffected.
+    allows ``dt <= 0.5 / 0.36 = 1.39``, so the default ``dt = 1`` is unaffected.
     """
     g = max(max_gradient(u), max_gradient(v))
     return float(dt) if g <= 0 else float(min(dt, limit / g))
@@ -242,9 +245,9 @@ def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = _BLEND.dt,
     Parameters
     ----------
     u0, v0 : (H, W) float images in [0, 1] (smoothed masks).
-    dt : explicit time step (default 0.5; see the module docstring for stability).
+    dt : explicit time step (default 1; see the module docstring for stability).
     tolerance : stop when the mean ``|u - v|`` over ``active`` is below it (default 1e-3).
-    max_iterations : hard limit on the number of steps (default 300).
+    max_iterations : hard limit on the number of steps (default 150).
     min_decrease : stop when the mean ``|u - v|`` decreases by less than this relative amount
         in one step (it stopped decreasing; default 1e-5).
     active : (H, W) bool pixels over which the mean is taken; default where ``u0 != v0``.
@@ -352,9 +355,10 @@ def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
     lit_i, lit_j : (H, W) bool lit masks ``S`` (True = lit, False = shadow).
     presmooth_sigma : Gaussian sigma in pixels of the initial smoothing (default 1.0; the
         evolution needs a non-zero gradient across the mask edges).
-    dt : explicit time step (default 0.5; stable up to at least 2, see the module docstring).
+    dt : explicit time step (default 1; capped where it would be unstable, see the module
+        docstring).
     tolerance : convergence threshold on the mean ``|u - v|`` (default 1e-3).
-    max_iterations : hard limit on the time steps (default 300; see the module docstring).
+    max_iterations : hard limit on the time steps (default 150; see the module docstring).
     min_decrease : relative decrease per step below which the evolution is considered to have
         stopped decreasing (default 1e-5).
     shrink_limit : a shadow component whose blended area is below this share of the mean of its
