@@ -86,7 +86,7 @@ class SparseLayers:
     def window(self, rows: slice, cols: slice) -> "SparseLayers":
         """The layers of the pixels ``[rows, cols]`` (slices with explicit bounds), each
         layer's pixels in the same order."""
-        h, w, c = self.shape
+        _, w, c = self.shape
         window_rows, window_cols = rows.stop - rows.start, cols.stop - cols.start
         out = SparseLayers((window_rows, window_cols, c))
         for index, values in zip(self.indices, self.values):
