@@ -678,12 +678,20 @@ class TilingConfig(Section):
         lights. The parts of a stage that look further (the highlight masks with their
         largest-component rule, the exemplar choice of hole filling and its locality scale)
         are computed once over the whole image and handed to every tile.
+    whole_image_fill : hole-fill the highlights over the whole image, image by image, before
+        the tiles (``relume.segmentation.whole_image_fills``), so that every tile's ``D``
+        is the untiled run's bit for bit and a hole is filled once, not by every tile it
+        overlaps. An image one of whose hole groups would need more memory to fill than a
+        tile's task (``relume.tiling.tile_memory_bytes``) is still filled by the tiles, so
+        that no task holds more. false: every tile fills its
+        crop's holes with the pixels it holds (issue 14 until session 8).
     """
 
     key: ClassVar[str] = "tiling"
 
     tile_size: int = setting(512, 0)
     halo: int = setting(64, 0)
+    whole_image_fill: bool = setting(True)
 
     def __post_init__(self) -> None:
         super().__post_init__()

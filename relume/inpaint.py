@@ -101,18 +101,74 @@ def fill_holes(image: np.ndarray, hole: np.ndarray, exemplars: np.ndarray | None
     if not hole.any():
         return out[..., 0] if grey else out
     variance = known_pixel_variance(image, hole) if known_variance is None else known_variance
-    locality_abs = float(locality) * variance
-    area = float(hole.size if image_area is None else image_area)
-    for ys, xs, own in _hole_groups(hole, radius, source_margin):
-        fill = hole[ys, xs]
-        loc = locality_abs * fill.size / area   # patchmatch divides by crop area
-        result = _fill_crop(sources[:, ys, xs], valid[:, ys, xs], fill, radius, levels,
-                            iterations_per_level, search_iterations, sigma_percentile, loc,
-                            seed, image_index, (origin[0] + ys.start, origin[1] + xs.start),
-                            telea_radius=telea_radius)
+    groups = hole_groups(hole, radius, source_margin)
+    crops = fill_hole_groups(groups, hole, lambda ys, xs: (sources[:, ys, xs], valid[:, ys, xs]),
+                             variance, hole.size if image_area is None else image_area,
+                             radius=radius, levels=levels,
+                             iterations_per_level=iterations_per_level,
+                             search_iterations=search_iterations,
+                             sigma_percentile=sigma_percentile, locality=locality, seed=seed,
+                             telea_radius=telea_radius, image_index=image_index, origin=origin)
+    for (ys, xs, own), result in zip(groups, crops):
         region = out[ys, xs]          # a view: writes go to ``out``
         region[own] = result[own]
     return out[..., 0] if grey else out
+
+
+def fill_hole_groups(groups: list, hole: np.ndarray, read_sources, known_variance: float,
+                     image_area: int, radius: int = _FILL.radius,
+                     levels: int | None = _FILL.pyramid_levels,
+                     iterations_per_level: int = _FILL.iterations_per_level,
+                     search_iterations: int = _FILL.search_iterations,
+                     sigma_percentile: float = _FILL.sigma_percentile,
+                     locality: float = _FILL.locality, seed: int = 0,
+                     telea_radius: float = _FILL.telea_radius, image_index: int = 0,
+                     origin: tuple[int, int] = (0, 0)):
+    """Yield, group by group, the filled crop of each of ``groups`` (:func:`hole_groups` of
+    ``hole``): the body of :func:`fill_holes` (paper section 4.1), for a caller that reads
+    each crop's sources itself -- from a store too large to hold, as the whole-image hole
+    filling of a tiled run does (issue 14).
+
+    ``read_sources(rows, cols)`` returns the crop's ``(sources, valid)``: (S, h, w, C)
+    float32 with the image first and (S, h, w) bool (:func:`fill_sources`).
+    ``known_variance`` and ``image_area`` are the image's ``V`` and pixel count; ``origin``
+    is where ``hole`` starts in the image; the other parameters are those of
+    :func:`fill_holes`. Yields (h, w, C) float32 crops, filled on their group's pixels
+    (and, for context, on the other groups' pixels inside the crop)."""
+    locality_abs = float(locality) * known_variance
+    for ys, xs, _ in groups:
+        fill = hole[ys, xs]
+        loc = locality_abs * fill.size / float(image_area)   # patchmatch divides by crop area
+        sources, valid = read_sources(ys, xs)
+        yield _fill_crop(sources, valid, fill, radius, levels, iterations_per_level,
+                         search_iterations, sigma_percentile, loc, seed, image_index,
+                         (origin[0] + ys.start, origin[1] + xs.start),
+                         telea_radius=telea_radius)
+
+
+#: Peak bytes of hole filling per pixel of a crop and source image (the exemplars and the
+#: image itself), per channel and beyond the channels: the pyramid of the sources, their
+#: validity, its integral image and the PatchMatch fields. Measured (tracemalloc): filling the
+#: gilded icon's largest highlight lobe, a 158,790-pixel crop with 7 RGB sources, peaked at
+#: 65 MiB, 61 bytes a source pixel.
+FILL_BYTES_PER_CHANNEL, FILL_BYTES_BEYOND_CHANNELS = 12, 25
+
+
+def fill_memory_bytes(pixels: int, sources: int, channels: int) -> int:
+    """Estimated peak memory (bytes) of filling the holes of a crop of ``pixels`` pixels from
+    ``sources`` images (the image and its exemplars) of ``channels`` channels."""
+    return int(pixels * sources * (FILL_BYTES_PER_CHANNEL * channels
+                                   + FILL_BYTES_BEYOND_CHANNELS))
+
+
+def fill_sources(image: np.ndarray, hole: np.ndarray, exemplars: np.ndarray | None = None,
+                 exemplar_valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The sources of :func:`fill_holes` as :func:`fill_hole_groups` reads them: (S, H, W, C)
+    float32, the image first and then the exemplars, and (S, H, W) bool, the pixels that may
+    be copied (the image's outside ``hole``, the exemplars' where ``exemplar_valid``; never a
+    non-finite one). Arguments as :func:`fill_holes`'s."""
+    _, _, sources, valid = _check_inputs(image, hole, exemplars, exemplar_valid)
+    return sources, valid
 
 
 def known_pixel_variance(image: np.ndarray, hole: np.ndarray) -> float:
@@ -153,30 +209,37 @@ def _check_inputs(image, hole, exemplars, exemplar_valid):
     return image, hole, sources, valid
 
 
-def _hole_groups(hole: np.ndarray, radius: int, source_margin: int | None):
-    """Crops around groups of hole pixels: holes closer than the margin form one group, and its
-    crop is the group's bounding box grown by ``max(margin, extent)`` pixels on every side.
+def hole_groups(hole: np.ndarray, radius: int = _FILL.radius,
+                source_margin: int | None = _FILL.source_margin) -> list:
+    """Crops around groups of hole pixels (paper 4.1: sources close to the hole): holes
+    closer than the margin of ``source_margin`` windows of radius ``radius`` form one group,
+    and its crop is the group's bounding box grown by ``max(margin, extent)`` pixels on every
+    side. ``source_margin`` None: one group, the whole image.
 
-    Yields ``(rows, cols, own)``: the crop as two slices and the (h, w) bool mask of this
-    group's hole pixels inside it (the crop may also hold parts of other groups' holes; they are
-    filled there too, for context, but written back only by their own group).
+    Returns a list of ``(rows, cols, own)``: the crop as two slices and the (h, w) bool mask
+    of this group's hole pixels inside it (the crop may also hold parts of other groups'
+    holes; they are filled there too, for context, but written back only by their own
+    group). Groups come in label order (row-major by their first pixel).
     """
     height, width = hole.shape
     if source_margin is None:
-        yield slice(0, height), slice(0, width), hole
-        return
+        return [(slice(0, height), slice(0, width), hole)]
     margin = max(int(source_margin), 1) * (2 * radius + 1)
     joined = ndimage.binary_dilation(hole, structure=np.ones((3, 3), bool),
                                      iterations=(margin + 1) // 2)
-    labels, count = ndimage.label(joined)
-    for label in range(1, count + 1):
-        own = hole & (labels == label)
-        rows = np.flatnonzero(own.any(axis=1))
-        cols = np.flatnonzero(own.any(axis=0))
+    labels, _ = ndimage.label(joined)
+    groups = []
+    # each group's pixels lie inside its joined component's box: look there only, so the
+    # cost is the image once, not once per group
+    for label, box in enumerate(ndimage.find_objects(labels), start=1):
+        own = hole[box] & (labels[box] == label)
+        rows = np.flatnonzero(own.any(axis=1)) + box[0].start
+        cols = np.flatnonzero(own.any(axis=0)) + box[1].start
         pad = max(margin, rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1)
         ys = slice(max(rows[0] - pad, 0), min(rows[-1] + 1 + pad, height))
         xs = slice(max(cols[0] - pad, 0), min(cols[-1] + 1 + pad, width))
-        yield ys, xs, own[ys, xs]
+        groups.append((ys, xs, hole[ys, xs] & (labels[ys, xs] == label)))
+    return groups
 
 
 def _fill_crop(sources, valid, fill, radius, levels, iterations, search_iterations,

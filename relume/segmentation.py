@@ -15,7 +15,7 @@
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -531,21 +531,25 @@ def exemplar_neighbours(directions: np.ndarray, masks: np.ndarray,
 
 
 def separate_highlight(images: np.ndarray, masks: np.ndarray, index: int, exemplars: np.ndarray,
-                       fill_options: dict | None = None, seed: int = 0
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       fill_options: dict | None = None, seed: int = 0,
+                       filled: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``D[i]`` and ``H[i]`` of one image (paper 4.1): the masked pixels are hole-filled from the
     image itself and from the images ``exemplars`` (their own highlight pixels excluded),
     clamped to ``D[i] <= R[i]``, and ``H[i] = R[i] - D[i]`` inside the mask, so that
     ``D[i] + H[i] = R[i]`` exactly. ``fill_options``: keyword arguments of
-    :func:`relume.inpaint.fill_holes` (default the configuration's ``hole_filling``)."""
+    :func:`relume.inpaint.fill_holes` (default the configuration's ``hole_filling``).
+    ``filled``: the image with its hole already filled (by :func:`whole_image_fills`, for a
+    spatial tile), which is then only clamped and split."""
     from relume.inpaint import fill_holes
 
     image, hole = np.asarray(images[index], dtype=np.float32), masks[index]
     if not hole.any():
         return image.copy(), np.zeros_like(image)
-    filled = fill_holes(image, hole, exemplars=np.asarray(images[exemplars], dtype=np.float32),
-                        exemplar_valid=~masks[exemplars], seed=seed, image_index=int(index),
-                        **(_FILL.fill_options() if fill_options is None else fill_options))
+    if filled is None:
+        filled = fill_holes(image, hole,
+                            exemplars=np.asarray(images[exemplars], dtype=np.float32),
+                            exemplar_valid=~masks[exemplars], seed=seed, image_index=int(index),
+                            **(_FILL.fill_options() if fill_options is None else fill_options))
     # A highlight only adds light, so the highlight-free image is never brighter than the
     # photograph. Clamping keeps R = D + H exact: an invented patch that is brighter than R
     # would otherwise survive in D (and in every interpolation of D) with H clipped to zero.
@@ -557,8 +561,10 @@ def separate_highlight(images: np.ndarray, masks: np.ndarray, index: int, exempl
 def _separate_task(task: tuple, inputs: dict) -> tuple[np.ndarray, np.ndarray]:
     """:func:`separate_highlight` of one image (a task of the executor)."""
     index, exemplars, seed, whole_image = task
+    context = inputs["context"]
+    filled = None if context is None else context.filled_image(index, inputs["images"][index])
     return separate_highlight(inputs["images"], inputs["masks"], index, exemplars,
-                              {**inputs["fill_options"], **whole_image}, seed)
+                              {**inputs["fill_options"], **whole_image}, seed, filled)
 
 
 def separate_highlights(images: np.ndarray, masks: np.ndarray, directions: np.ndarray,
@@ -577,7 +583,8 @@ def separate_highlights(images: np.ndarray, masks: np.ndarray, directions: np.nd
     configuration's ``hole_filling``); ``exemplar_images`` and ``exemplar_candidates`` those of
     :func:`exemplar_neighbours`. ``context`` (:class:`SegmentationContext`): ``images`` are a
     spatial tile of the capture, and the exemplars, the locality scale and the position of
-    the draws are the whole image's.
+    the draws are the whole image's; the images it holds filled already
+    (:func:`whole_image_fills`) are only split.
     """
     diffuse = np.empty(images.shape, dtype=np.float32)
     highlight = np.empty(images.shape, dtype=np.float32)
@@ -589,7 +596,7 @@ def separate_highlights(images: np.ndarray, masks: np.ndarray, directions: np.nd
     tasks = [(i, nbrs, seed, whole[i]) for i, nbrs in enumerate(exemplars)]
     from relume.executor import SerialExecutor
 
-    inputs = dict(images=images, masks=masks,
+    inputs = dict(images=images, masks=masks, context=context,
                   fill_options=_FILL.fill_options() if fill_options is None else fill_options)
     bar = _progress_bar(len(tasks), progress, "highlight separation")
     try:
@@ -623,6 +630,13 @@ class SegmentationContext:
         hole filling's locality term, :func:`relume.inpaint.known_pixel_variance`).
     image_area : pixels of the whole image.
     origin : (row, column) of the tile's first pixel in the whole image.
+    fills : (n, H, W, C) array-like over the whole image (a zarr array), or None: the images
+        hole-filled over the whole image (:func:`whole_image_fills`), valid on their hole
+        pixels.
+    filled : (n,) bool, the images whose holes ``fills`` holds (the others are filled by each
+        tile on its crop); None when there are no ``fills``.
+    window : (rows, cols) of the tile in the whole image, where ``fills`` is read; None for
+        the whole image.
     """
 
     masks: object
@@ -630,12 +644,27 @@ class SegmentationContext:
     variances: np.ndarray
     image_area: int
     origin: tuple[int, int] = (0, 0)
+    fills: object = None
+    filled: np.ndarray | None = None
+    window: tuple[slice, slice] | None = None
 
     def crop(self, rows: slice, cols: slice) -> "SegmentationContext":
-        """The context of the tile ``rows`` x ``cols`` of the whole image (masks read now)."""
+        """The context of the tile ``rows`` x ``cols`` of the whole image (masks read now,
+        ``fills`` image by image as the tile's segmentation asks)."""
         masks = np.asarray(self.masks[:, rows, cols], dtype=bool)
-        return SegmentationContext(masks, self.exemplars, self.variances, self.image_area,
-                                   (rows.start or 0, cols.start or 0))
+        return replace(self, masks=masks, origin=(rows.start or 0, cols.start or 0),
+                       window=(rows, cols))
+
+    def filled_image(self, index: int, image: np.ndarray) -> np.ndarray | None:
+        """Image ``index`` (``image``, this context's crop of it) with its hole filled as over
+        the whole image: ``fills`` on the hole pixels, the image elsewhere; None when the
+        tile must fill it itself (not in :attr:`filled`) or has no hole pixel here."""
+        hole = np.asarray(self.masks[index], dtype=bool)
+        if self.fills is None or not self.filled[index] or not hole.any():
+            return None
+        rows, cols = self.window or (slice(None), slice(None))
+        fill = np.asarray(self.fills[index, rows, cols], dtype=np.float32)
+        return np.where(hole[..., None], fill, np.asarray(image, dtype=np.float32))
 
     def fill_options(self) -> list[dict]:
         """Per light, the keyword arguments of :func:`relume.inpaint.fill_holes` that make a
@@ -679,6 +708,84 @@ def whole_image_context(images, directions: np.ndarray, config=None, full_sphere
     exemplars = exemplar_neighbours(directions, _ImageByImage(masks), fill.exemplar_images,
                                     fill.exemplar_candidates)
     return SegmentationContext(masks, exemplars, variances, height * width)
+
+
+def whole_image_fills(images, context: SegmentationContext, fills_out, config=None,
+                      largest_crop: int | None = None, executor=None,
+                      progress: bool = False) -> np.ndarray:
+    """Hole-fill every image of a capture over the whole image (paper 4.1; issue 14), so that
+    a spatial tile's ``D`` is the untiled run's, bit for bit, and no hole is filled twice by
+    the tiles it overlaps.
+
+    Image ``i``'s hole groups (:func:`relume.inpaint.hole_groups` of ``context.masks[i]``)
+    are filled one by one, each reading only its crop of the image and of its exemplar
+    images (``context.exemplars[i]``) from ``images`` (an (n, H, W, C) array-like, such as a
+    zarr array), with the whole image's locality scale and draws: what
+    :func:`relume.inpaint.fill_holes` of the whole image does. The filled values are written
+    here, by the caller's process, into ``fills_out`` (an (n, H, W, C) array or zarr array)
+    on the hole pixels; the others keep what they held, and only the hole pixels are meant
+    to be read back (:meth:`SegmentationContext.filled_image`). An image one of whose
+    crops exceeds ``largest_crop`` pixels is left to the tiles (which fill it on their crops,
+    with what they hold), so no task holds more than a tile's worth of pixels. Images are the
+    tasks of ``executor`` (serial when None).
+
+    Returns the (n,) bool :attr:`SegmentationContext.filled`.
+    """
+    from relume.executor import SerialExecutor
+
+    config = config or DEFAULTS
+    inputs = dict(images=images, masks=context.masks,
+                  variances=context.variances, image_area=context.image_area,
+                  options=config.hole_filling.fill_options(), seed=int(config.seed),
+                  largest_crop=largest_crop)
+    tasks = [(i, np.asarray(e, np.int64)) for i, e in enumerate(context.exemplars)]
+    bar = _progress_bar(len(tasks), progress, "hole filling")
+    filled = np.zeros(len(tasks), bool)
+    try:
+        results = (executor or SerialExecutor()).map(_whole_image_fill_task, tasks, inputs, 1)
+        for (i, _), pieces in zip(tasks, results):
+            filled[i] = pieces is not None
+            for rows, cols, own, values in pieces or []:
+                region = np.asarray(fills_out[i, rows, cols], dtype=np.float32)
+                region[own] = values
+                fills_out[i, rows, cols] = region
+            bar.update()
+    finally:
+        bar.close()
+    return filled
+
+
+def _whole_image_fill_task(task: tuple, inputs: dict) -> list | None:
+    """The hole filling of one image over the whole image (:func:`whole_image_fills`, a task
+    of the executor): per hole group ``(rows, cols, own, values)``, its crop, its pixels there
+    and their filled values (the caller writes them, so a task never writes to shared
+    storage); None when one of its crops is too large."""
+    from relume.inpaint import fill_hole_groups, fill_sources, hole_groups
+
+    index, exemplars = task
+    images, masks = inputs["images"], inputs["masks"]
+    options = dict(inputs["options"])
+    hole = np.asarray(masks[index], dtype=bool)
+    if not hole.any():
+        return []
+    groups = hole_groups(hole, options["radius"], options.pop("source_margin"))
+    largest = inputs["largest_crop"]
+    if largest is not None and any((ys.stop - ys.start) * (xs.stop - xs.start) > largest
+                                   for ys, xs, _ in groups):
+        return None
+
+    def read_sources(rows, cols):
+        image = np.asarray(images[index, rows, cols], dtype=np.float32)
+        others = np.stack([np.asarray(images[j, rows, cols], dtype=np.float32)
+                           for j in exemplars]) if len(exemplars) else None
+        valid = None if others is None else ~np.stack(
+            [np.asarray(masks[j, rows, cols], dtype=bool) for j in exemplars])
+        return fill_sources(image, hole[rows, cols], others, valid)
+
+    crops = fill_hole_groups(groups, hole, read_sources, float(inputs["variances"][index]),
+                             int(inputs["image_area"]), seed=inputs["seed"],
+                             image_index=int(index), **options)
+    return [(ys, xs, own, result[own]) for (ys, xs, own), result in zip(groups, crops)]
 
 
 class _ImageByImage:

@@ -84,7 +84,7 @@ def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
     summary = RunSummary(measured=field.n)
     with open_executor(executor, config.execution) as executor:
         start = time.perf_counter()
-        context = context_stage(field, work, config, progress)
+        context = context_stage(field, work, config, progress, executor)
         summary.seconds["context"] = time.perf_counter() - start
         echo(f"context: {summary.seconds['context']:.1f} s ({len(tiles)} tiles of "
              f"{config.tiling.tile_size} px with a {config.tiling.halo} px halo)")

@@ -8,7 +8,12 @@ spatial tile instead:
    once, one image in memory at a time, and handed to every tile
    (:func:`relume.segmentation.whole_image_context`): the highlight masks (their
    largest-component rule must see whole components; kept as a zarr array in the work
-   folder), the exemplar lights of hole filling and its locality scale.
+   folder), the exemplar lights of hole filling and its locality scale. With
+   ``tiling.whole_image_fill`` the holes are then filled over the whole image, image by image
+   on the executor, each hole group reading only its crop
+   (:func:`relume.segmentation.whole_image_fills`, into a zarr array of the work folder):
+   a tile's ``D`` is then the untiled run's, and a hole is filled once instead of by every
+   tile that overlaps it.
 2. ``tiles``: every tile reads its pixels and a halo of ``tiling.halo`` pixels around them,
    runs segmentation, map upsampling and synthesis on them (paper sections 4-6, the same
    functions as untiled) and writes its core -- the tile without the halo -- into the dense
@@ -30,7 +35,8 @@ draws of the patch searches are keyed by the position in the whole image
 (:mod:`relume.patches`), so a pixel draws the same numbers in any tile. What still differs
 from an untiled run is what a stage sees beyond the halo (the optical flow of a highlight
 cluster that reaches the crop's edge, or of every highlight with ``flow.boxes = "union"``; the
-level sets' distances; hole filling around a highlight larger than the halo): measured by
+level sets' distances; without ``tiling.whole_image_fill``, or for an image one of whose
+hole groups would need more memory than a tile, hole filling near the crop's edge): measured by
 ``benchmarks/scale.py`` (row ``tiled-vs-untiled-1mp``). The flow-trust and sharp-shadow
 trust maps and the mixer (``mixing.superres``) are measured per tile, on its own pixels.
 """
@@ -40,7 +46,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -53,8 +59,9 @@ __all__ = ["Tile", "combine_results", "context_stage", "fit_tile", "run_tiles", 
            "tile_count", "tile_grid", "tile_memory_bytes", "tile_workers", "tiles_at_once",
            "upsample_tiled"]
 
-#: The dense store and the masks of the work folder.
-DENSE_STORE, MASK_STORE, TILE_RESULTS = "dense.zarr", "masks.zarr", "tiles"
+#: The dense store, the masks and the hole fills of the work folder.
+DENSE_STORE, MASK_STORE, FILL_STORE = "dense.zarr", "masks.zarr", "fills.zarr"
+TILE_RESULTS = "tiles"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -170,11 +177,13 @@ def upsample_tiled(field: ReflectanceField, work, config: Config, executor: Exec
     context = None
     if model is None:
         start = time.perf_counter()
-        context = context_stage(field, work, config, progress)
+        context = context_stage(field, work, config, progress, executor)
         summary.seconds["context"] = time.perf_counter() - start
+        filled = "" if context.filled is None else (
+            f", hole filling of {int(context.filled.sum())} of {field.n} images")
         echo(f"context: {summary.seconds['context']:.1f} s (highlight masks and exemplars of "
-             f"the whole image; {len(tiles)} tiles of {config.tiling.tile_size} px with a "
-             f"{config.tiling.halo} px halo)")
+             f"the whole image{filled}; {len(tiles)} tiles of {config.tiling.tile_size} px "
+             f"with a {config.tiling.halo} px halo)")
     _create_dense_store(work.path / DENSE_STORE, len(directions), field.shape, config)
     results = run_tiles(field, tiles, context, work, config, executor, progress, stop_after,
                         dense=work.path / DENSE_STORE,
@@ -208,9 +217,10 @@ class DenseLights:
     shadow_trust: float | None
 
 
-def context_stage(field, work, config: Config, progress: bool):
-    """The whole image's :class:`relume.segmentation.SegmentationContext`, its masks in the
-    work folder's zarr array (computed once; read back on resume)."""
+def context_stage(field, work, config: Config, progress: bool, executor: Executor | None = None):
+    """The whole image's :class:`relume.segmentation.SegmentationContext`, its masks and
+    (with ``tiling.whole_image_fill``) its hole fills in zarr arrays of the work folder
+    (computed once, the fills with ``executor``; read back on resume)."""
     import zarr
 
     from relume.segmentation import SegmentationContext, whole_image_context
@@ -218,20 +228,57 @@ def context_stage(field, work, config: Config, progress: bool):
     path, facts = work.path / MASK_STORE, work.path / "context.json"
     if work.done("context"):
         values = json.loads(facts.read_text())
-        return SegmentationContext(zarr.open_array(str(path), mode="r"),
-                                   [np.asarray(e, np.int64) for e in values["exemplars"]],
-                                   np.asarray(values["variances"]), values["image_area"])
+        context = SegmentationContext(zarr.open_array(str(path), mode="r"),
+                                      [np.asarray(e, np.int64) for e in values["exemplars"]],
+                                      np.asarray(values["variances"]), values["image_area"])
+        if values.get("filled") is None:
+            return context
+        return replace(context, fills=zarr.open_array(str(work.path / FILL_STORE), mode="r"),
+                       filled=np.asarray(values["filled"], bool))
     n, (height, width) = field.n, field.shape[:2]
     side = config.tiling.tile_size
     masks = zarr.create_array(str(path), shape=(n, height, width), dtype=bool,
                               chunks=(1, min(side, height), min(side, width)), overwrite=True)
     context = whole_image_context(field.images, field.directions, config, field.full_sphere,
                                   masks_out=masks, progress=progress)
+    filled = None
+    if config.tiling.whole_image_fill:
+        context, filled = _fill_stage(field, work, context, config, executor, progress)
     facts.write_text(json.dumps({"exemplars": [e.tolist() for e in context.exemplars],
                                  "variances": context.variances.tolist(),
-                                 "image_area": context.image_area}))
+                                 "image_area": context.image_area,
+                                 "filled": None if filled is None else filled.tolist()}))
     work.finish("context")
     return context
+
+
+def _fill_stage(field, work, context, config: Config, executor: Executor | None,
+                progress: bool):
+    """The whole-image hole filling of the context stage
+    (:func:`relume.segmentation.whole_image_fills`) into the work folder's fill array, one
+    chunk per image and tile; no task holding more than a tile's task
+    (:func:`tile_memory_bytes`, :func:`relume.inpaint.fill_memory_bytes`). Returns the context
+    holding the fills and the images filled."""
+    import zarr
+
+    from relume.executor import SerialExecutor
+    from relume.inpaint import fill_memory_bytes
+    from relume.outputs import sync_tree
+    from relume.segmentation import whole_image_fills
+
+    (height, width, channels), side = field.shape, config.tiling.tile_size
+    chunks = (1, min(side, height), min(side, width), channels)
+    fills = zarr.create_array(str(work.path / FILL_STORE), shape=(field.n, height, width,
+                                                                 channels),
+                              dtype="float32", chunks=chunks, overwrite=True)
+    # a fill task may hold what a tile task holds
+    sources = 1 + config.hole_filling.exemplar_images
+    largest = (tile_memory_bytes(field.n, channels, config)
+               // fill_memory_bytes(1, sources, channels))
+    filled = whole_image_fills(field.images, context, fills, config, largest_crop=largest,
+                               executor=executor or SerialExecutor(), progress=progress)
+    sync_tree(work.path / FILL_STORE)     # the workers' writes, before the stage counts as done
+    return replace(context, fills=fills, filled=filled), filled
 
 
 def _create_dense_store(path: Path, count: int, shape, config: Config) -> None:

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from skimage.restoration import inpaint_biharmonic
 
-from relume.inpaint import downsample, fill_holes, telea
+from relume.inpaint import (downsample, fill_hole_groups, fill_holes, fill_memory_bytes, fill_sources,
+                            hole_groups, known_pixel_variance, telea)
 
 MARKER = 100.0
 
@@ -109,3 +110,37 @@ def test_downsample_is_conservative():
     assert not coarse_valid[0, 0, 0] and coarse_valid[0, 0, 1] and coarse_valid[1].all()
     assert coarse.max() < MARKER
     np.testing.assert_allclose(coarse[1, 0, 0, 0], images[1, :2, :2, 0].mean())
+
+
+def test_groups_fill_as_fill_holes_does_from_crops_read_one_by_one(textured):
+    """:func:`fill_hole_groups` fed crop by crop (as a tiled run's whole-image fill reads a
+    store) gives :func:`fill_holes`'s pixels, and its memory estimate bounds the peak."""
+    import tracemalloc
+
+    image, hole = textured
+    exemplars = np.stack([np.roll(image, 1, axis=1), np.roll(image, -2, axis=0)])
+    valid = np.ones(exemplars.shape[:3], bool)
+    valid[0, 30:40, 30:40] = False
+    expected = fill_holes(image, hole, exemplars, valid, seed=3, image_index=2,
+                          source_margin=1)
+    groups = hole_groups(hole, source_margin=1)
+    assert len(groups) == 2                         # the square and the disc, 1 window apart
+    read = []
+
+    def read_sources(rows, cols):
+        read.append((rows, cols))
+        return fill_sources(image[rows, cols], hole[rows, cols], exemplars[:, rows, cols],
+                            valid[:, rows, cols])
+
+    tracemalloc.start()
+    crops = list(fill_hole_groups(groups, hole, read_sources, known_pixel_variance(image, hole),
+                                  hole.size, seed=3, image_index=2))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert read == [(ys, xs) for ys, xs, _ in groups]
+    out = image.copy()
+    for (ys, xs, own), crop in zip(groups, crops):
+        out[ys, xs][own] = crop[own]
+    np.testing.assert_array_equal(out, expected)
+    largest = max((ys.stop - ys.start) * (xs.stop - xs.start) for ys, xs, _ in groups)
+    assert peak <= 2 * fill_memory_bytes(largest, 3, 3)

@@ -3,6 +3,7 @@ one, resumed, on several executors and through the CLI."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,9 @@ from relume.capture import load_zarr
 from relume.config import Config
 from relume.errors import ConfigError
 from relume.executor import ProcessExecutor, SerialExecutor
+from relume.field import ReflectanceField
 from relume.pipeline import upsample
+from relume.segmentation import segment_field, whole_image_context, whole_image_fills
 from relume.synthetic import default_scene, dome_directions, render_field
 from relume.tiling import tile_grid, tile_memory_bytes, tiles_at_once
 
@@ -125,6 +128,50 @@ def test_tiles_beyond_the_halo_stay_close_to_untiled(wide_field, untiled_images,
     reports = tiled.metadata["field"]["edge_reports"]
     edges = [(r["level"], tuple(r["ends"])) for r in reports]
     assert len(edges) == len(set(edges))             # one report per edge, naming its tiles
+
+
+def _tile_diffuse(field, config, context, tile) -> np.ndarray:
+    """``D`` of one tile's crop, segmented with ``context`` cropped to it."""
+    rows, cols = tile.crop
+    crop = ReflectanceField(field.images[:, rows, cols], field.directions, field.names)
+    return segment_field(crop, config, workers=1, context=context.crop(rows, cols)).diffuse
+
+
+def test_whole_image_fills_give_every_tile_the_untiled_highlight_free_images(wide_field) -> None:
+    """Filled over the whole image, a tile's ``D`` is the untiled one bit for bit; filled on
+    the tile's crop alone, the holes near the crop's edge come out otherwise."""
+    config = tiled_config(64)
+    untiled = segment_field(wide_field, config, workers=1).diffuse
+    context = whole_image_context(wide_field.images, wide_field.directions, config)
+    fills = np.zeros(wide_field.images.shape, np.float32)
+    filled = whole_image_fills(wide_field.images, context, fills, config,
+                               executor=ProcessExecutor(2))
+    assert filled.all() and np.asarray(context.masks).any()
+    with_fills = replace(context, fills=fills, filled=filled)
+    differ_alone = 0
+    for tile in tile_grid(64, 256, 64, 64):
+        rows, cols = tile.crop
+        np.testing.assert_array_equal(_tile_diffuse(wide_field, config, with_fills, tile),
+                                      untiled[:, rows, cols])
+        alone = _tile_diffuse(wide_field, config, context, tile)
+        differ_alone += np.count_nonzero(alone != untiled[:, rows, cols])
+    assert differ_alone > 0
+
+
+def test_an_image_whose_hole_needs_a_crop_above_the_bound_is_left_to_the_tiles(
+        wide_field) -> None:
+    config = tiled_config(64)
+    context = whole_image_context(wide_field.images, wide_field.directions, config)
+    fills = np.zeros(wide_field.images.shape, np.float32)
+    filled = whole_image_fills(wide_field.images, context, fills, config, largest_crop=40 * 40)
+    with_holes = np.asarray(context.masks).reshape(wide_field.n, -1).any(axis=1)
+    assert with_holes.any()
+    np.testing.assert_array_equal(filled, ~with_holes)   # every group's crop is above 40 x 40
+    assert not fills.any()
+    tile = tile_grid(64, 256, 64, 64)[1]
+    np.testing.assert_array_equal(
+        _tile_diffuse(wide_field, config, replace(context, fills=fills, filled=filled), tile),
+        _tile_diffuse(wide_field, config, context, tile))
 
 
 def test_a_killed_run_resumes_with_only_the_unfinished_tiles(wide_field, untiled_images,
