@@ -681,17 +681,19 @@ class TilingConfig(Section):
     whole_image_fill : hole-fill the highlights over the whole image, image by image, before
         the tiles (``relume.segmentation.whole_image_fills``), so that every tile's ``D``
         is the untiled run's bit for bit and a hole is filled once, not by every tile it
-        overlaps. An image one of whose hole groups would need more memory to fill than a
+        overlaps. Default false: on the gilded icon tiled to 6 MP it made the run 30 %
+        slower (878 -> 1145 s, ``benchmarks/scale.py --rows gilded-6mp-w2``), since a large
+        lobe then gets its whole source margin where a tile clips it. An image one of whose hole groups would need more memory to fill than a
         tile's task (``relume.tiling.tile_memory_bytes``) is still filled by the tiles, so
         that no task holds more. false: every tile fills its
-        crop's holes with the pixels it holds (issue 14 until session 8).
+        crop's holes with the pixels it holds.
     """
 
     key: ClassVar[str] = "tiling"
 
     tile_size: int = setting(512, 0)
     halo: int = setting(64, 0)
-    whole_image_fill: bool = setting(True)
+    whole_image_fill: bool = setting(False)
 
     def __post_init__(self) -> None:
         super().__post_init__()

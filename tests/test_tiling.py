@@ -114,16 +114,20 @@ def test_one_tile_of_the_whole_image_is_the_paper_path(tmp_path: Path) -> None:
     assert whole.names == tiled.names
 
 
+@pytest.mark.parametrize("whole_image_fill", [False, True])
 def test_tiles_beyond_the_halo_stay_close_to_untiled(wide_field, untiled_images,
-                                                     tmp_path: Path) -> None:
+                                                     tmp_path: Path, whole_image_fill) -> None:
     output = tmp_path / "tiled.zarr"
     lines = []
-    upsample(wide_field, output, tiled_config(64), executor=ProcessExecutor(2), echo=lines.append)
+    config = tiled_config(64, **{"tiling.whole_image_fill": whole_image_fill})
+    upsample(wide_field, output, config, executor=ProcessExecutor(2), echo=lines.append)
     tiled = load_zarr(output)
     assert tiled.n == len(untiled_images) > wide_field.n
     assert psnr(untiled_images, np.asarray(tiled.images)) >= 50
     np.testing.assert_array_equal(np.asarray(tiled.images[:wide_field.n]), wide_field.images)
     assert any(line.startswith("context:") and "4 tiles of 64 px" in line for line in lines)
+    filling = [line for line in lines if f"hole filling of {wide_field.n} of" in line]
+    assert len(filling) == int(whole_image_fill)
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())   # work folder removed
     reports = tiled.metadata["field"]["edge_reports"]
     edges = [(r["level"], tuple(r["ends"])) for r in reports]
@@ -174,9 +178,12 @@ def test_an_image_whose_hole_needs_a_crop_above_the_bound_is_left_to_the_tiles(
         _tile_diffuse(wide_field, config, context, tile))
 
 
+@pytest.mark.parametrize("whole_image_fill", [False, True])
 def test_a_killed_run_resumes_with_only_the_unfinished_tiles(wide_field, untiled_images,
-                                                             tmp_path: Path, request) -> None:
-    output, config = tmp_path / "tiled.zarr", tiled_config(64)
+                                                             tmp_path: Path, request,
+                                                             whole_image_fill) -> None:
+    output = tmp_path / "tiled.zarr"
+    config = tiled_config(64, **{"tiling.whole_image_fill": whole_image_fill})
     upsample(wide_field, output, config, executor=SerialExecutor(), stop_after="tiles-partial")
     assert not output.exists()
     finished = sorted(p.name for p in (tmp_path / f".{output.name}.relume-work" / "tiles")
