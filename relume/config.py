@@ -681,12 +681,14 @@ class TilingConfig(Section):
     whole_image_fill : hole-fill the highlights over the whole image, image by image, before
         the tiles (``relume.segmentation.whole_image_fills``), so that every tile's ``D``
         is the untiled run's bit for bit and a hole is filled once, not by every tile it
-        overlaps. Default false: on the gilded icon tiled to 6 MP it made the run 30 %
-        slower (878 -> 1145 s, ``benchmarks/scale.py --rows gilded-6mp-w2``), since a large
-        lobe then gets its whole source margin where a tile clips it. An image one of whose hole groups would need more memory to fill than a
+        overlaps. An image one of whose hole groups would need more memory to fill than a
         tile's task (``relume.tiling.tile_memory_bytes``) is still filled by the tiles, so
-        that no task holds more. false: every tile fills its
-        crop's holes with the pixels it holds.
+        that no task holds more. false (the default): every tile fills its crop's holes with
+        the pixels it holds. Measured (``benchmarks/scale.py --rows gilded-6mp-w2``): the
+        gilded icon tiled to 6 MP took 878 s without and 1145 s with it: filling 29 of its
+        30 images whole took 239 s, while the tiles' segmentation got about 9 s faster, and
+        its most costly image is left to the tiles either way (docs/decisions.md, "spatial
+        tiles").
     """
 
     key: ClassVar[str] = "tiling"
