@@ -241,13 +241,12 @@ def context_stage(field, work, config: Config, progress: bool, executor: Executo
                               chunks=(1, min(side, height), min(side, width)), overwrite=True)
     context = whole_image_context(field.images, field.directions, config, field.full_sphere,
                                   masks_out=masks, progress=progress)
-    filled = None
     if config.tiling.whole_image_fill:
-        context, filled = _fill_stage(field, work, context, config, executor, progress)
+        context = _fill_stage(field, work, context, config, executor, progress)
+    filled = None if context.filled is None else context.filled.tolist()
     facts.write_text(json.dumps({"exemplars": [e.tolist() for e in context.exemplars],
                                  "variances": context.variances.tolist(),
-                                 "image_area": context.image_area,
-                                 "filled": None if filled is None else filled.tolist()}))
+                                 "image_area": context.image_area, "filled": filled}))
     work.finish("context")
     return context
 
@@ -258,7 +257,7 @@ def _fill_stage(field, work, context, config: Config, executor: Executor | None,
     (:func:`relume.segmentation.whole_image_fills`) into the work folder's fill array, one
     chunk per image and tile; no task holding more than a tile's task
     (:func:`tile_memory_bytes`, :func:`relume.inpaint.fill_memory_bytes`). Returns the context
-    holding the fills and the images filled."""
+    holding the fills and which images they hold."""
     import zarr
 
     from relume.executor import SerialExecutor
@@ -278,7 +277,7 @@ def _fill_stage(field, work, context, config: Config, executor: Executor | None,
     filled = whole_image_fills(field.images, context, fills, config, largest_crop=largest,
                                executor=executor or SerialExecutor(), progress=progress)
     sync_tree(work.path / FILL_STORE)     # the workers' writes, before the stage counts as done
-    return replace(context, fills=fills, filled=filled), filled
+    return replace(context, fills=fills, filled=filled)
 
 
 def _create_dense_store(path: Path, count: int, shape, config: Config) -> None:
