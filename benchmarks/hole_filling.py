@@ -109,9 +109,8 @@ def main() -> None:
     reference = reference_image(field.images, seg.reference_quantile)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")   # the lobes kept by --max-area none are large
-        masks = highlight_masks(field.images, reference, f_highlight=seg.f_highlight,
-                                p_floor=seg.highlight_p_floor, dilation=seg.highlight_dilation,
-                                saturation=seg.saturation, max_area=max_area)
+        masks = highlight_masks(field.images, reference,
+                                **{**seg.mask_options(), "max_area": max_area})
     holes = borrowed_holes(masks)
     megapixels = field.images.shape[1] * field.images.shape[2] / 1e6
     print(f"# python benchmarks/hole_filling.py --settings {args.settings} --max-area "

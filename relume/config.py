@@ -193,6 +193,12 @@ class SegmentationConfig(Section):
         lobes stay in ``D`` (our addition: hole filling cannot invent the surface under a lobe
         covering half the image; measured -3 dB on SynthRTI Single/Object1/material6). null
         keeps every component.
+    max_area_join : box size (px) of a dilation that joins close highlight components into
+        one lobe for ``max_highlight_area``; the lobe's size is its mask pixels (our addition:
+        a broad lobe cut into pieces by a few darker pixels, as by the seams of the gilded icon
+        tiled to 6 MP, is still a lobe hole filling would have to invent; there the pieces, 4 %
+        of the image each, made one hole group of 63 %). 5, the highlight dilation's box,
+        joins pieces less than about 5 px apart. 0 or 1: each component alone (as before).
     """
 
     key: ClassVar[str] = "segmentation"
@@ -203,6 +209,13 @@ class SegmentationConfig(Section):
     saturation: float | None = setting(0.999, 0.0, low_open=True)
     highlight_dilation: int = setting(5, 0)
     max_highlight_area: float | None = setting(0.05, 0.0, 1.0, low_open=True)
+    max_area_join: int = setting(5, 0)
+
+    def mask_options(self) -> dict:
+        """The keyword arguments of :func:`relume.segmentation.highlight_masks` but ``reference``."""
+        return {"f_highlight": self.f_highlight, "p_floor": self.highlight_p_floor,
+                "dilation": self.highlight_dilation, "saturation": self.saturation,
+                "max_area": self.max_highlight_area, "max_area_join": self.max_area_join}
 
 
 @dataclass(frozen=True)

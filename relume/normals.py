@@ -573,9 +573,7 @@ def paper_labels(field, config=None, segmentation=None, executor=None,
         return np.asarray(segmentation.lit, bool), np.asarray(segmentation.highlight_mask, bool)
     seg, shadows = config.segmentation, config.shadows
     reference = reference_image(field.images, seg.reference_quantile)
-    highlight = highlight_masks(field.images, reference, f_highlight=seg.f_highlight,
-                                p_floor=seg.highlight_p_floor, dilation=seg.highlight_dilation,
-                                saturation=seg.saturation, max_area=seg.max_highlight_area)
+    highlight = highlight_masks(field.images, reference, **seg.mask_options())
     lit = shadow_maps(field.images, field.directions, f_lit=shadows.f_lit,
                       spacing_deg=shadows.f_lit_spacing_deg, quantile=seg.reference_quantile,
                       presmooth_sigma=shadows.presmooth_sigma, full_sphere=field.full_sphere,

@@ -84,10 +84,14 @@ def _box_dilate(mask: np.ndarray, size: int) -> np.ndarray:
     return cv2.dilate(mask.view(np.uint8), kernel).view(bool)
 
 
-def _drop_large_components(mask: np.ndarray, largest: float) -> np.ndarray:
-    """``mask`` without its 8-connected components of more than ``largest`` pixels."""
-    _, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    too_large = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] > largest) + 1
+def _drop_large_components(mask: np.ndarray, largest: float, join: int = 0) -> np.ndarray:
+    """``mask`` without its lobes of more than ``largest`` pixels. A lobe is an 8-connected
+    component of ``mask`` dilated by a ``join`` x ``join`` box (join <= 1: of ``mask`` itself),
+    and its size is the count of ``mask``'s own pixels in it."""
+    joined = _box_dilate(mask, int(join))
+    count, labels = cv2.connectedComponents(joined.view(np.uint8), connectivity=8)
+    sizes = np.bincount(labels[mask], minlength=count)
+    too_large = np.flatnonzero(sizes[1:] > largest) + 1
     if len(too_large) == 0:
         return mask
     return mask & ~np.isin(labels, too_large)
@@ -99,6 +103,7 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
                     dilation: int = _SEG.highlight_dilation,
                     saturation: float | None = _SEG.saturation,
                     max_area: float | None = _SEG.max_highlight_area,
+                    max_area_join: int = _SEG.max_area_join,
                     warn_fraction: float = 0.2) -> np.ndarray:
     """Highlight masks ``M_high`` of paper section 4.1 (METHOD.md, "Segmentation").
 
@@ -109,7 +114,8 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
 
     Broad lobes are not highlights here (our addition to the paper, which assumes small
     highlights): a connected component of the dilated mask larger than ``max_area`` of the
-    image is dropped, so the lobe stays in ``D``. Hole filling cannot invent the surface
+    image is dropped, so the lobe stays in ``D``; components closer than about
+    ``max_area_join`` px count as one. Hole filling cannot invent the surface
     under a lobe that covers a large part of the image (measured on SynthRTI
     Single/Object1/material6, whose zenith lobe covers 49 % of the image: the invented ``D``
     cost 3 dB against linear blending at 60 deg, and ``H = R - D`` carried the invented
@@ -129,6 +135,9 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
         above 1 are real radiance, not clipping).
     max_area : largest connected highlight, as a share of the image (default 0.05); larger
         components are left out of the mask. None keeps every component.
+    max_area_join : box size (px) of the dilation that joins close components into one lobe
+        for ``max_area`` (default 5; a lobe's size is still counted in the mask's own
+        pixels). 0 or 1: each component alone.
     warn_fraction : warn (naming the image) when more than this share of an image is masked.
 
     Returns
@@ -148,7 +157,7 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
             mask |= all_channels(image >= saturation)
         out[i] = _box_dilate(mask, int(dilation))
         if max_area is not None:
-            out[i] = _drop_large_components(out[i], max_area * height * width)
+            out[i] = _drop_large_components(out[i], max_area * height * width, max_area_join)
         share = out[i].mean()
         if share > warn_fraction:
             warnings.warn(f"highlight mask of image {i} covers {100 * share:.0f}% of the image "
@@ -697,9 +706,7 @@ def whole_image_context(images, directions: np.ndarray, config=None, full_sphere
     try:
         for i in range(n):
             image = np.asarray(images[i], dtype=np.float32)
-            mask = highlight_masks(image[None], reference, f_highlight=seg.f_highlight,
-                                   p_floor=seg.highlight_p_floor, dilation=seg.highlight_dilation,
-                                   saturation=seg.saturation, max_area=seg.max_highlight_area)[0]
+            mask = highlight_masks(image[None], reference, **seg.mask_options())[0]
             masks[i] = mask
             variances[i] = known_pixel_variance(image, mask)
             bar.update()
@@ -840,9 +847,7 @@ def segment_field(field, config=None, workers: int | None = None, progress: bool
     if context is not None:
         masks = np.asarray(context.masks, dtype=bool)
     else:
-        masks = highlight_masks(field.images, reference, f_highlight=seg.f_highlight,
-                                p_floor=seg.highlight_p_floor, dilation=seg.highlight_dilation,
-                                saturation=seg.saturation, max_area=seg.max_highlight_area)
+        masks = highlight_masks(field.images, reference, **seg.mask_options())
     with open_executor(executor, config.execution, workers) as executor:
         diffuse, highlight = separate_highlights(field.images, masks, field.directions,
                                                  field.full_sphere, fill.fill_options(),

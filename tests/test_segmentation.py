@@ -129,6 +129,25 @@ def test_broad_lobe_stays_in_diffuse_small_glint_is_masked():
     assert everything[0][lobe].all()
 
 
+def _squares(gap: int) -> np.ndarray:
+    """8 images of a 200 x 200 matte plane whose first image holds two bright 30 x 30
+    squares (2.25 % of the image each) ``gap`` px apart."""
+    images = np.full((8, 200, 200, 3), 0.1, np.float32)
+    images[0, 20:50, 20:50] = 1.0
+    images[0, 20:50, 50 + gap:80 + gap] = 1.0
+    return images
+
+
+def test_close_lobes_count_as_one_for_max_area_far_ones_do_not():
+    reference = np.full((200, 200), 0.1, np.float32)
+    close = _squares(gap=6)       # dilated by 5 px, 2 px apart: one lobe of 2 x 2.9 %
+    assert not highlight_masks(close, reference, max_area=0.05)[0].any()
+    apart = highlight_masks(close, reference, max_area=0.05, max_area_join=0)[0]
+    assert apart[20:50, 20:50].all() and apart[20:50, 56:86].all()
+    far = highlight_masks(_squares(gap=60), reference, max_area=0.05)[0]
+    assert far[20:50, 20:50].all() and far[20:50, 110:140].all()
+
+
 def test_diffuse_never_brighter_than_the_photograph(dome):
     masks = highlight_masks(dome.images, reference_image(dome.images))
     index = int(np.argmax(masks.sum(axis=(1, 2))))
