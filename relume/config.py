@@ -195,10 +195,11 @@ class SegmentationConfig(Section):
         keeps every component.
     max_area_join : box size (px) of a dilation that joins close highlight components into
         one lobe for ``max_highlight_area``; the lobe's size is its mask pixels (our addition:
-        a broad lobe cut into pieces by a few darker pixels, as by the seams of the gilded icon
-        tiled to 6 MP, is still a lobe hole filling would have to invent; there the pieces, 4 %
-        of the image each, made one hole group of 63 %). 5, the highlight dilation's box,
-        joins pieces less than about 5 px apart. 0 or 1: each component alone (as before).
+        a broad lobe cut into pieces by thin darker lines is still a lobe hole filling would
+        have to invent: on the gilded icon tiled to 6 MP one light's lobe fell into ~2,500
+        pieces of at most 1.7 % of the image, kept, which made one hole group of 63 %). 5, the
+        highlight dilation's box, joins pieces less than about 5 px apart. 0 or 1: each
+        component alone (as before).
     """
 
     key: ClassVar[str] = "segmentation"
