@@ -213,7 +213,8 @@ class SegmentationConfig(Section):
     max_area_join: int = setting(5, 0)
 
     def mask_options(self) -> dict:
-        """The keyword arguments of :func:`relume.segmentation.highlight_masks` but ``reference``."""
+        """The keyword arguments of :func:`relume.segmentation.highlight_masks` (all but the
+        images and ``reference``)."""
         return {"f_highlight": self.f_highlight, "p_floor": self.highlight_p_floor,
                 "dilation": self.highlight_dilation, "saturation": self.saturation,
                 "max_area": self.max_highlight_area, "max_area_join": self.max_area_join}
