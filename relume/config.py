@@ -309,6 +309,13 @@ class ShadowsConfig(Section):
     presmooth_sigma: float = setting(1.0, 0.0)
     labels: str = setting("paper", choices=("paper", "shading"))
 
+    def map_options(self, quantile: float) -> dict:
+        """Keyword arguments of :func:`relume.segmentation.shadow_maps` (``quantile``: the
+        seeds' rank quantile, ``segmentation.reference_quantile``)."""
+        return dict(self.options("f_lit", "cosine_prior", "level_quantile", "level_factor",
+                                 "presmooth_sigma"),
+                    spacing_deg=self.f_lit_spacing_deg, quantile=quantile)
+
 
 @dataclass(frozen=True)
 class FlowConfig(Section):
@@ -704,6 +711,17 @@ class TilingConfig(Section):
         30 images whole took 239 s, while the tiles' segmentation got about 9 s faster, and
         its most costly image is left to the tiles either way (docs/decisions.md, "spatial
         tiles").
+    shadow_halo : pixels around a tile's crop, a multiple of 64, over which the shadow maps
+        are level-set blended (section 5.2 and the sharp-shadow validation): the tile's own
+        maps inside, the ring labelled from the capture's images and the whole image's
+        highlight masks (``relume.segmentation.unfilled_shadow_maps``). A blend moves a
+        boundary half way to where the other light puts it, at most one pixel per time step,
+        so a pixel's label depends on boundaries up to ``level_sets.max_iterations`` (150) px
+        away; on sparse domes shadows move further than ``halo`` between two lights
+        (``relume.tiling.shadow_window``). Default 128, so that ``halo + shadow_halo`` (192)
+        covers that reach: on the 1 MP analytic capture in 256-px tiles the 16-px band along
+        the tile borders went from 44.0 to 57.0 dB PSNR against the untiled run, in the same
+        time (464-468 s against 526 s); 0 blends over the crop alone.
     """
 
     key: ClassVar[str] = "tiling"
@@ -711,10 +729,11 @@ class TilingConfig(Section):
     tile_size: int = setting(512, 0)
     halo: int = setting(64, 0)
     whole_image_fill: bool = setting(False)
+    shadow_halo: int = setting(128, 0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("tile_size", "halo"):
+        for name in ("tile_size", "halo", "shadow_halo"):
             value = getattr(self, name)
             if value % TILE_ALIGNMENT:
                 raise ConfigError(f"tiling.{name} = {value} must be a multiple of "

@@ -423,6 +423,46 @@ def shadow_maps(diffuse: np.ndarray, directions: np.ndarray, f_lit: float = _SHA
     return grow_lit(seeds, lum, graph)
 
 
+def unfilled_shadow_maps(images, masks, directions: np.ndarray, full_sphere: bool = False,
+                         config=None) -> np.ndarray:
+    """Shadow maps of pixels whose highlights were not separated (no ``D``): those of
+    :func:`shadow_maps` on ``L = lum(R)``, each highlight-masked entry of ``L`` replaced by
+    the pixel's seed threshold ``P_D`` (a highlight lies on a lit surface: it stays a lit seed,
+    and its brightness does not make the lights around it shadow). A spatial tile labels the
+    ring of pixels around its crop so (:func:`relume.tiling.shadow_window`): a level-set blend
+    there only needs where the shadow boundaries lie.
+
+    Parameters
+    ----------
+    images : (n, H, W, C) linear images ``R`` (a lazy array is read one image at a time).
+    masks : (n, H, W) bool highlight masks (:func:`highlight_masks`).
+    directions : (n, 3) light directions.
+    full_sphere : the lights cover both hemispheres.
+    config : :class:`relume.config.Config` (its ``shadows`` and the seeds' quantile
+        ``segmentation.reference_quantile``); defaults when None.
+
+    Returns
+    -------
+    (n, H, W) bool: True = lit.
+
+    References
+    ----------
+    Paper section 4.2 on the unseparated images; our addition for spatial tiles (issue 14).
+    """
+    config = config or DEFAULTS
+    shadows, quantile = config.shadows, config.segmentation.reference_quantile
+    n = len(directions)
+    lum = np.empty((n,) + tuple(masks.shape[1:]), np.float32)
+    for i in range(n):
+        lum[i] = smoothed_luminance(np.asarray(images[i], np.float32)[None],
+                                    shadows.presmooth_sigma)[0]
+    rank = int(round(quantile * (n - 1)))
+    level = np.partition(lum, rank, axis=0)[rank]
+    lum = np.where(np.asarray(masks, bool), level[None], lum)
+    options = dict(shadows.map_options(quantile), presmooth_sigma=0.0)
+    return shadow_maps(lum, directions, full_sphere=full_sphere, **options)
+
+
 def pack_shadow_maps(lit: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
     """Pack (n, H, W) bool maps to bits (``np.packbits`` along the pixel axis): 1 bit a pixel.
 
@@ -856,11 +896,8 @@ def segment_field(field, config=None, workers: int | None = None, progress: bool
                                                  exemplar_images=fill.exemplar_images,
                                                  exemplar_candidates=fill.exemplar_candidates,
                                                  context=context)
-    lit = shadow_maps(diffuse, field.directions, f_lit=shadows.f_lit,
-                      spacing_deg=shadows.f_lit_spacing_deg, quantile=seg.reference_quantile,
-                      presmooth_sigma=shadows.presmooth_sigma, full_sphere=field.full_sphere,
-                      cosine_prior=shadows.cosine_prior, level_quantile=shadows.level_quantile,
-                      level_factor=shadows.level_factor)
+    lit = shadow_maps(diffuse, field.directions, full_sphere=field.full_sphere,
+                      **shadows.map_options(seg.reference_quantile))
     if shadows.labels == "shading":   # issue 13: relabel by shading, from these labels
         from relume.normals import estimate_normals
 

@@ -126,13 +126,16 @@ def tile_memory_bytes(lights: int, channels: int, config: Config) -> int:
     """Estimated peak memory of one tile's task (bytes): a worker's base, ``STACKS_PER_TILE``
     float32 stacks of the lights over the tile's crop, and per dense direction its shadow
     map (1 bit a pixel), its highlight layer (sparse, counted as a quarter of the pixels) and
-    one image being synthesised."""
+    one image being synthesised; with ``tiling.shadow_halo``, the shadow maps over the
+    crop's window and the luminance the ring is labelled from (:func:`shadow_window`)."""
     side = (config.tiling.tile_size or 4096) + 2 * config.tiling.halo
     pixels = side * side
+    window = (side + 2 * config.tiling.shadow_halo) ** 2 if config.tiling.shadow_halo else 0
     dense = lights * 4 ** config.levels
     stacks = STACKS_PER_TILE * lights * pixels * channels * 4
     maps = dense * pixels * (1 / 8 + channels * 4 / 4)
-    return int(WORKER_BASE_BYTES + stacks + maps + 4 * pixels * channels * 4)
+    shadow_window = dense * window / 8 + lights * window * 4     # (and its luminance, once)
+    return int(WORKER_BASE_BYTES + stacks + maps + shadow_window + 4 * pixels * channels * 4)
 
 
 def tiles_at_once(lights: int, channels: int, config: Config, workers: int) -> int:
@@ -391,7 +394,9 @@ def fit_tile(tile: Tile, inputs: dict):
     seg = segment_field(field, config, executor=serial, context=inputs["context"].crop(rows, cols))
     seconds["segmentation"] = time.perf_counter() - start
     start = time.perf_counter()
-    maps = upsample_segmentation(field, seg, config, executor=serial, release_highlights=True)
+    window = shadow_window(tile, inputs, seg.lit, config, field.full_sphere)
+    maps = upsample_segmentation(field, seg, config, executor=serial, release_highlights=True,
+                                 shadow_window=window)
     seconds["maps"] = time.perf_counter() - start
     start = time.perf_counter()
     mixer = fit_superres_mixer(field, config)
@@ -400,6 +405,50 @@ def fit_tile(tile: Tile, inputs: dict):
     model.origin = tile.origin
     seconds["mixing"] = time.perf_counter() - start
     return model, seconds
+
+
+def shadow_window(tile: Tile, inputs: dict, lit: np.ndarray, config: Config,
+                  full_sphere: bool = False):
+    """The :class:`relume.upsampling.ShadowWindow` of one tile: its crop's shadow maps ``lit``
+    inside the ring of ``config.tiling.shadow_halo`` pixels around the crop (clipped to the
+    image), the ring labelled from the capture's images and the whole image's highlight masks
+    (:func:`relume.segmentation.unfilled_shadow_maps`). None when the halo is 0 or the crop
+    is the whole image.
+
+    Why: a level-set blend moves a shadow's boundary half way to where the other light puts
+    it, so a pixel's blended label depends on boundaries as far away as the shadow moves
+    between two neighbouring lights (at most one pixel per time step,
+    ``level_sets.max_iterations`` of them); on the 1 MP analytic capture that is more than
+    the 64-px halo: its tiles of 256 px differed from the untiled run by 44.0 dB PSNR in the
+    16-px band along their borders, 57.0 dB with a 128-px ring (``benchmarks/scale.py``, row
+    ``tiled-vs-untiled-1mp``). Labelling the ring from the images instead of the untiled
+    run's maps changed that by less than 0.01 dB."""
+    from relume.segmentation import unfilled_shadow_maps
+    from relume.upsampling import ShadowWindow
+
+    ring = config.tiling.shadow_halo
+    height, width = inputs["images"].shape[1:3]
+    rows, cols = tile.crop
+    window_rows = slice(max(rows.start - ring, 0), min(rows.stop + ring, height))
+    window_cols = slice(max(cols.start - ring, 0), min(cols.stop + ring, width))
+    if ring == 0 or (window_rows, window_cols) == (rows, cols):
+        return None
+    window = unfilled_shadow_maps(_Window(inputs["images"], window_rows, window_cols),
+                                  inputs["context"].masks[:, window_rows, window_cols],
+                                  inputs["directions"], full_sphere, config)
+    top, left = rows.start - window_rows.start, cols.start - window_cols.start
+    window[:, top:top + lit.shape[1], left:left + lit.shape[2]] = lit
+    return ShadowWindow.of(window, top, left)
+
+
+class _Window:
+    """Images ``[i]`` of a (lazy) stack read over one window only."""
+
+    def __init__(self, images, rows: slice, cols: slice) -> None:
+        self.images, self.rows, self.cols = images, rows, cols
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return np.asarray(self.images[i, self.rows, self.cols])
 
 
 def synthesise_tile(model, tile: Tile, dense: str | Path) -> tuple[float, float]:

@@ -221,19 +221,56 @@ def mix_with_cross_fade(flowed: np.ndarray, highlight_a: np.ndarray, highlight_b
     return (w * flowed + (1.0 - w) * fade).astype(np.float32)
 
 
+@dataclass
+class ShadowWindow:
+    """The shadow maps of every direction over a window larger than the maps' image, which
+    lies in it at row ``top``, column ``left`` (a spatial tile's crop and the ring of its
+    neighbours' pixels around it): level-set blends are made over the window and cropped, so
+    that a front that travels further than the crop's halo is blended as in the whole image
+    (:mod:`relume.tiling`, ``tiling.shadow_halo``)."""
+
+    lit_packed: np.ndarray      # (k, H_w, ceil(W_w / 8)) uint8
+    shape: tuple[int, int]      # (H_w, W_w)
+    top: int
+    left: int
+
+    @classmethod
+    def of(cls, lit: np.ndarray, top: int, left: int) -> "ShadowWindow":
+        """The window of the measured maps ``lit`` (n, H_w, W_w) bool."""
+        packed, _ = pack_shadow_maps(np.asarray(lit, bool))
+        return cls(packed, tuple(lit.shape[1:]), int(top), int(left))
+
+    def lit(self, i: int) -> np.ndarray:
+        """Shadow map ``i`` over the window, (H_w, W_w) bool."""
+        return unpack_shadow_maps(self.lit_packed[i:i + 1], (1,) + self.shape)[0]
+
+    def crop(self, lit: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """The part of a window map ``lit`` that is the image of ``shape``."""
+        return lit[self.top:self.top + shape[0], self.left:self.left + shape[1]]
+
+
 def _edge_task(edge: tuple[int, int], inputs: dict):
     """One edge of the current level (a task of the executor; ``inputs``: the level's maps
-    and the parameters)."""
+    and the parameters; with ``inputs["window"]``, a :class:`ShadowWindow`, the shadow map is
+    blended over the window and returned packed over the window too)."""
     a, b = edge
-    maps = inputs["maps"]
-    lit_k, highlight_k, info = midpoint_maps(maps.lit(a), maps.lit(b), maps.highlight[a],
+    maps, window = inputs["maps"], inputs["window"]
+    if window is None:
+        lit_a, lit_b = maps.lit(a), maps.lit(b)
+    else:
+        lit_a, lit_b = window.lit(a), window.lit(b)
+    lit_k, highlight_k, info = midpoint_maps(lit_a, lit_b, maps.highlight[a],
                                              maps.highlight[b], inputs["flow"], inputs["levelset"],
                                              maps.flow_trust)
+    window_packed = None
+    if window is not None:
+        window_packed = pack_shadow_maps(lit_k[None])[0][0]
+        lit_k = window.crop(lit_k, maps.image_shape[:2])
     packed, _ = pack_shadow_maps(lit_k[None])
     flat = highlight_k.reshape(-1, highlight_k.shape[-1])
     nonzero = nonzero_pixels(flat)
     warning = info.warning if info.vanished else None
-    return packed[0], nonzero, flat[nonzero].copy(), warning
+    return packed[0], nonzero, flat[nonzero].copy(), warning, window_packed
 
 
 # ---------------------------------------------------------------------------------------------
@@ -244,7 +281,8 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
                   levels: int = DEFAULTS.levels,
                   full_sphere: bool = False, flow_params=None, levelset_params: dict | None = None,
                   executor: Executor | None = None, progress: bool = False, only_edges=None,
-                  flow_trust: np.ndarray | None = None) -> UpsampledMaps:
+                  flow_trust: np.ndarray | None = None,
+                  shadow_window: "ShadowWindow | None" = None) -> UpsampledMaps:
     """Subdivide the light mesh ``levels`` times, synthesising the maps of every midpoint.
 
     Paper section 5 with METHOD.md: each level inserts the normalised midpoint of every edge of
@@ -268,6 +306,10 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
     flow_trust : optional (H, W) weights of the flow against the cross-fade of the highlight
         layers (:func:`relume.validation.highlight_flow_trust`); None uses the flow everywhere
         (the paper).
+    shadow_window : optional :class:`ShadowWindow` of the measured maps over a window that
+        holds ``lit`` (a spatial tile's crop and a ring around it): every level's shadow maps
+        are blended over the window and cropped (the window's maps of the new directions are
+        added to it). None blends over ``lit``'s own image.
     """
     n, h, w = lit.shape
     layers = SparseLayers(tuple(highlight.shape[1:]))
@@ -281,7 +323,7 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
         flow_trust=None if flow_trust is None else np.asarray(flow_trust, np.float32))
     for level in range(1, levels + 1):
         _subdivide_once(maps, level, full_sphere, flow_params, levelset_params,
-                        executor or SerialExecutor(), progress, only_edges)
+                        executor or SerialExecutor(), progress, only_edges, shadow_window)
     measured = triangulate(maps.directions[:n], full_sphere=full_sphere)
     maps.triangle, maps.weights = barycentric_weights(measured, maps.directions)
     return maps
@@ -289,7 +331,8 @@ def upsample_maps(directions: np.ndarray, lit: np.ndarray, highlight: np.ndarray
 
 def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
                           executor: Executor | None = None, progress: bool = False,
-                          release_highlights: bool = False) -> UpsampledMaps:
+                          release_highlights: bool = False,
+                          shadow_window: ShadowWindow | None = None) -> UpsampledMaps:
     """Paper section 5 on a segmented field, with the trust maps measured on the capture.
 
     The flow-trust map of the highlight layers (when ``config.flow.trust_check``;
@@ -308,6 +351,10 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
     release_highlights : bool, set ``seg.highlight`` to None once the maps hold the highlight
         layers sparse, before the shadow validation (a spatial tile's dense ``H`` is 0.3 GiB
         of a 640 x 640, 60-light crop).
+    shadow_window : optional :class:`ShadowWindow` of ``seg.lit`` and a ring around it (a
+        spatial tile's, :func:`relume.tiling.shadow_window`): the level-set blends of the maps
+        and of the sharp-shadow validation are made over the window, and the validation counts
+        the triples whose maps differ in it.
 
     Returns
     -------
@@ -333,7 +380,7 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
     maps = upsample_maps(field.directions, seg.lit, seg.highlight, levels=config.levels,
                          full_sphere=field.full_sphere, flow_params=flow,
                          levelset_params=level_sets, executor=executor, progress=progress,
-                         flow_trust=trust)
+                         flow_trust=trust, shadow_window=shadow_window)
     if release_highlights:
         seg.highlight = None
     if synthesis.sharp_shadow_check:
@@ -345,24 +392,29 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
             t_range=synthesis.sharp_trust_t_range,
             min_opposition=synthesis.sharp_trust_min_opposition,
             reconstruct_options=synthesis.fit_options(), levelset_options=level_sets,
-            executor=executor)
+            executor=executor, lit_around=None if shadow_window is None else (
+                unpack_shadow_maps(shadow_window.lit_packed[:field.n],
+                                   (field.n,) + shadow_window.shape),
+                (shadow_window.top, shadow_window.left)))
     return maps
 
 
 def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_params,
-                    levelset_params, executor: Executor, progress: bool, only_edges) -> None:
+                    levelset_params, executor: Executor, progress: bool, only_edges,
+                    window: ShadowWindow | None = None) -> None:
     from relume.progress import progress as progress_of
 
     pairs, midpoints = _next_level(maps.directions, full_sphere, level, only_edges)
     start = len(maps.directions)
-    inputs = dict(maps=maps, flow=flow_params, levelset=levelset_params)
+    inputs = dict(maps=maps, flow=flow_params, levelset=levelset_params, window=window)
     bar = progress_of(total=len(pairs), desc=f"level {level} edges", unit="edge",
                       enabled=progress)
-    new_packed = []
+    new_packed, new_window = [], []
     try:
-        for k, (packed, index, values, warning) in enumerate(
+        for k, (packed, index, values, warning, window_packed) in enumerate(
                 counted(executor.map(_edge_task, [tuple(p) for p in pairs], inputs, 16), bar)):
             new_packed.append(packed)
+            new_window.append(window_packed)
             maps.highlight.indices.append(index)
             maps.highlight.values.append(values)
             if warning:
@@ -372,6 +424,8 @@ def _subdivide_once(maps: UpsampledMaps, level: int, full_sphere: bool, flow_par
         bar.close()
     if new_packed:
         maps.lit_packed = np.concatenate([maps.lit_packed, np.stack(new_packed)])
+        if window is not None:
+            window.lit_packed = np.concatenate([window.lit_packed, np.stack(new_window)])
     maps.directions = np.concatenate([maps.directions, midpoints])
     maps.level = np.concatenate([maps.level, np.full(len(pairs), level)])
     maps.parents = np.concatenate([maps.parents, pairs.astype(int)])

@@ -250,3 +250,21 @@ def test_cosine_prior_keeps_the_grazing_ring_of_a_matte_plane_lit(matte_rings):
     grazing = np.degrees(np.arcsin(matte_rings.directions[:, 2])) < 15
     assert (~plain[grazing]).mean() > 0.9
     assert (~prior[grazing]).mean() < 0.02
+
+
+def test_unfilled_shadow_maps_are_those_of_the_images_where_nothing_is_masked() -> None:
+    from relume.segmentation import shadow_maps, unfilled_shadow_maps
+    from relume.synthetic import default_scene, dome_directions, render
+
+    directions = dome_directions(12)
+    images = render(default_scene(width=48, height=32), directions).images
+    masks = np.zeros(images.shape[:3], bool)
+    from relume.config import DEFAULTS as config
+    expected = shadow_maps(images, directions,
+                           **config.shadows.map_options(config.segmentation.reference_quantile))
+    assert np.array_equal(unfilled_shadow_maps(images, masks, directions), expected)
+    # a masked light is a lit seed however dark its image is there
+    dark = images.copy()
+    dark[3, 5, 7] = 0.0
+    masks[3, 5, 7] = True
+    assert unfilled_shadow_maps(dark, masks, directions)[3, 5, 7]

@@ -114,12 +114,15 @@ def test_one_tile_of_the_whole_image_is_the_paper_path(tmp_path: Path) -> None:
     assert whole.names == tiled.names
 
 
-@pytest.mark.parametrize("whole_image_fill", [False, True])
+@pytest.mark.parametrize("whole_image_fill, shadow_halo",
+                         [(False, 128), (True, 128), (False, 0)])
 def test_tiles_beyond_the_halo_stay_close_to_untiled(wide_field, untiled_images,
-                                                     tmp_path: Path, whole_image_fill) -> None:
+                                                     tmp_path: Path, whole_image_fill,
+                                                     shadow_halo) -> None:
     output = tmp_path / "tiled.zarr"
     lines = []
-    config = tiled_config(64, **{"tiling.whole_image_fill": whole_image_fill})
+    config = tiled_config(64, **{"tiling.whole_image_fill": whole_image_fill,
+                                 "tiling.shadow_halo": shadow_halo})
     upsample(wide_field, output, config, executor=ProcessExecutor(2), echo=lines.append)
     tiled = load_zarr(output)
     assert tiled.n == len(untiled_images) > wide_field.n
@@ -132,6 +135,33 @@ def test_tiles_beyond_the_halo_stay_close_to_untiled(wide_field, untiled_images,
     reports = tiled.metadata["field"]["edge_reports"]
     edges = [(r["level"], tuple(r["ends"])) for r in reports]
     assert len(edges) == len(set(edges))             # one report per edge, naming its tiles
+
+
+def test_a_tiles_shadow_window_is_its_own_maps_inside_a_ring_labelled_from_the_images(
+        wide_field) -> None:
+    from types import SimpleNamespace
+
+    from relume.segmentation import unfilled_shadow_maps
+    from relume.tiling import shadow_window
+
+    images, directions = wide_field.images, wide_field.directions
+    masks = np.zeros(images.shape[:3], bool)
+    masks[:, 10:20, 100:120] = True
+    inputs = dict(images=images, directions=directions, context=SimpleNamespace(masks=masks))
+    tile = tile_grid(64, 256, 64, 64)[1]                 # crop columns 0-192 of 256
+    rows, cols = tile.crop
+    lit = np.random.default_rng(0).random((len(images), 64, 192)) < 0.5
+    assert shadow_window(tile, inputs, lit,
+                         tiled_config(64, **{"tiling.shadow_halo": 0})) is None
+    window = shadow_window(tile, inputs, lit, tiled_config(64, **{"tiling.shadow_halo": 128}))
+    assert (window.top, window.left, window.shape) == (0, 0, (64, 256))    # clipped
+    ring = unfilled_shadow_maps(images, masks, directions)
+    for i in (0, 5):
+        np.testing.assert_array_equal(window.lit(i)[:, :192], lit[i])
+        np.testing.assert_array_equal(window.lit(i)[:, 192:], ring[i][:, 192:])
+    whole = tile_grid(64, 256, 256, 64)[0]               # a crop of the whole image
+    assert shadow_window(whole, inputs, lit, tiled_config(256, **{"tiling.shadow_halo": 128})) \
+        is None
 
 
 def _tile_diffuse(field, config, context, tile) -> np.ndarray:

@@ -202,3 +202,33 @@ def test_saved_maps_keep_both_trust_maps(tmp_path):
     up.save_upsampled(maps, tmp_path / "none.npz")
     loaded = up.load_upsampled(tmp_path / "none.npz")
     assert loaded.flow_trust is None and loaded.shadow_trust is None
+
+
+def _far_moving_shadows(size: int = 160):
+    """Shadow maps of 12 dome lights whose one cast shadow, a band left of a vertical edge,
+    moves by more than 40 px between neighbouring lights (the edge's column follows the
+    light's azimuth)."""
+    directions = dome_directions(12)
+    columns = np.arange(size)[None, :]
+    azimuth = np.arctan2(directions[:, 1], directions[:, 0])
+    edge = (size / 2 + 0.35 * size * np.cos(azimuth)).astype(int)
+    lit = np.broadcast_to(columns >= edge[:, None, None], (12, size, size)).copy()
+    return directions, lit
+
+
+def test_a_shadow_window_blends_a_crop_as_the_whole_image_does() -> None:
+    """A crop whose shadows move further than its own width gets the whole image's blends
+    when its maps are blended over a window holding it (a spatial tile's ring)."""
+    directions, lit = _far_moving_shadows()
+    empty = np.zeros(lit.shape + (1,), np.float32)
+    whole = upsample_maps(directions, lit, empty, levels=1)
+    rows, cols = slice(48, 112), slice(48, 112)
+    crop = (len(lit), 64, 64, 1)
+    window = up.ShadowWindow.of(lit, rows.start, cols.start)
+    windowed = upsample_maps(directions, lit[:, rows, cols], np.zeros(crop, np.float32),
+                             levels=1, shadow_window=window)
+    alone = upsample_maps(directions, lit[:, rows, cols], np.zeros(crop, np.float32), levels=1)
+    expected = whole.lit_all()[:, rows, cols]
+    assert np.array_equal(windowed.lit_all(), expected)
+    assert len(window.lit_packed) == len(whole.directions)   # the window grew with the maps
+    assert not np.array_equal(alone.lit_all(), expected)     # what the window is for
