@@ -718,10 +718,10 @@ class TilingConfig(Section):
         boundary half way to where the other light puts it, at most one pixel per time step,
         so a pixel's label depends on boundaries up to ``level_sets.max_iterations`` (150) px
         away; on sparse domes shadows move further than ``halo`` between two lights
-        (``relume.tiling.shadow_window``). Default 128, so that ``halo + shadow_halo`` (192)
-        covers that reach: on the 1 MP analytic capture in 256-px tiles the 16-px band along
-        the tile borders went from 44.0 to 57.0 dB PSNR against the untiled run, in the same
-        time (464-468 s against 526 s); 0 blends over the crop alone.
+        (``relume.tiling.shadow_window``). On the 1 MP analytic capture in 256-px tiles the
+        16-px band along the tile borders is 43.8 dB PSNR from the untiled run at its worst
+        image with 0 (the crop alone; 320 s), 57.0 dB with 64 (390 s) and with 128 (445 s;
+        docs/decisions.md, "spatial tiles"). Default 64.
     """
 
     key: ClassVar[str] = "tiling"
@@ -729,7 +729,7 @@ class TilingConfig(Section):
     tile_size: int = setting(512, 0)
     halo: int = setting(64, 0)
     whole_image_fill: bool = setting(False)
-    shadow_halo: int = setting(128, 0)
+    shadow_halo: int = setting(64, 0)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -296,6 +296,13 @@ def overlap_ratio(shadow_i: np.ndarray, shadow_j: np.ndarray) -> float:
     return int(np.count_nonzero(shadow_i & shadow_j)) / min(a, b)
 
 
+def blend_margin(presmooth_sigma: float = _BLEND.presmooth_sigma) -> int:
+    """Pixels around the differences of two maps that :func:`blend_shadow_maps` evolves (twice
+    the smoothing's support, plus 2)."""
+    radius = int(np.ceil(4 * presmooth_sigma)) if presmooth_sigma > 0 else 0
+    return 2 * radius + 2
+
+
 def _difference_box(lit_i: np.ndarray, lit_j: np.ndarray, margin: int):
     """Bounding box ``(top, bottom, left, right)`` of ``lit_i != lit_j`` grown by ``margin``
     and clipped to the image, or None when the masks are equal."""
@@ -307,6 +314,28 @@ def _difference_box(lit_i: np.ndarray, lit_j: np.ndarray, margin: int):
     h, w = lit_i.shape
     return (int(max(rows[0] - margin, 0)), int(min(rows[-1] + 1 + margin, h)),
             int(max(cols[0] - margin, 0)), int(min(cols[-1] + 1 + margin, w)))
+
+
+def differences_reaching(lit_i: np.ndarray, lit_j: np.ndarray, region: tuple[slice, slice],
+                         margin: int) -> np.ndarray:
+    """``lit_j`` with every difference from ``lit_i`` removed (set to ``lit_i``) but those of
+    the components of ``lit_i != lit_j`` (grown by ``margin`` px, so that differences close
+    enough to interact in a blend are one) that reach ``region`` (rows, columns slices).
+
+    A blend changes a pixel only inside a difference component and its smoothing margin, so
+    over ``region`` :func:`blend_shadow_maps` of ``lit_i`` and the result is that of
+    ``lit_i`` and ``lit_j`` but for the stopping rule, which averages over the evolved box;
+    the box then spans only what reaches ``region`` (a spatial tile's crop inside its window,
+    :class:`relume.upsampling.ShadowWindow`)."""
+    differ = np.asarray(lit_i, bool) != np.asarray(lit_j, bool)
+    if not differ.any():
+        return np.asarray(lit_j, bool)
+    size = 2 * margin + 1
+    grown = cv2.dilate(differ.view(np.uint8), np.ones((size, size), np.uint8)).astype(bool)
+    labels, _ = ndimage.label(grown, structure=np.ones((3, 3), bool))
+    reaching = np.unique(labels[region])
+    keep = np.isin(labels, reaching[reaching > 0])
+    return np.where(differ & ~keep, lit_i, lit_j)
 
 
 def shadow_components(shadow_i: np.ndarray, shadow_j: np.ndarray, shadow_blend: np.ndarray,
@@ -380,8 +409,7 @@ def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
                          f"{lit_j.shape}")
     out = lit_i.copy()
     info = BlendInfo()
-    radius = int(np.ceil(4 * presmooth_sigma)) if presmooth_sigma > 0 else 0
-    box = _difference_box(lit_i, lit_j, 2 * radius + 2)
+    box = _difference_box(lit_i, lit_j, blend_margin(presmooth_sigma))
     if box is not None:
         t, b, l, r = box
         u0 = smooth_mask(lit_i[t:b, l:r], presmooth_sigma)

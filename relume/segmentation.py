@@ -456,9 +456,11 @@ def unfilled_shadow_maps(images, masks, directions: np.ndarray, full_sphere: boo
     for i in range(n):
         lum[i] = smoothed_luminance(np.asarray(images[i], np.float32)[None],
                                     shadows.presmooth_sigma)[0]
-    rank = int(round(quantile * (n - 1)))
-    level = np.partition(lum, rank, axis=0)[rank]
-    lum = np.where(np.asarray(masks, bool), level[None], lum)
+    rank, masks = int(round(quantile * (n - 1))), np.asarray(masks, bool)
+    for top in range(0, lum.shape[1], 64):     # in strips: no second copy of the stack
+        strip, masked = lum[:, top:top + 64], masks[:, top:top + 64]
+        level = np.partition(strip, rank, axis=0)[rank]
+        np.copyto(strip, np.broadcast_to(level, strip.shape), where=masked)
     options = dict(shadows.map_options(quantile), presmooth_sigma=0.0)
     return shadow_maps(lum, directions, full_sphere=full_sphere, **options)
 

@@ -419,9 +419,9 @@ def shadow_window(tile: Tile, inputs: dict, lit: np.ndarray, config: Config,
     it, so a pixel's blended label depends on boundaries as far away as the shadow moves
     between two neighbouring lights (at most one pixel per time step,
     ``level_sets.max_iterations`` of them); on the 1 MP analytic capture that is more than
-    the 64-px halo: its tiles of 256 px differed from the untiled run by 44.0 dB PSNR in the
-    16-px band along their borders, 57.0 dB with a 128-px ring (``benchmarks/scale.py``, row
-    ``tiled-vs-untiled-1mp``). Labelling the ring from the images instead of the untiled
+    the 64-px halo: its tiles of 256 px differed from the untiled run by 43.8 dB PSNR in the
+    16-px band along their borders, 57.0 dB with a 64- or 128-px ring (``benchmarks/scale.py``,
+    row ``tiled-vs-untiled-1mp``). Labelling the ring from the images instead of the untiled
     run's maps changed that by less than 0.01 dB."""
     from relume.segmentation import unfilled_shadow_maps
     from relume.upsampling import ShadowWindow

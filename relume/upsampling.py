@@ -244,9 +244,29 @@ class ShadowWindow:
         """Shadow map ``i`` over the window, (H_w, W_w) bool."""
         return unpack_shadow_maps(self.lit_packed[i:i + 1], (1,) + self.shape)[0]
 
+    def pair(self, a: int, b: int, shape: tuple[int, int], levelset_options: dict | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Maps ``a`` and ``b`` over the window, ``b``'s differences from ``a`` kept only where
+        they reach the image of ``shape`` (:func:`relume.levelset.differences_reaching`)."""
+        return window_pair(self.lit(a), self.lit(b), self.top, self.left, shape,
+                           levelset_options)
+
     def crop(self, lit: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """The part of a window map ``lit`` that is the image of ``shape``."""
         return lit[self.top:self.top + shape[0], self.left:self.left + shape[1]]
+
+
+def window_pair(lit_a: np.ndarray, lit_b: np.ndarray, top: int, left: int,
+                shape: tuple[int, int], levelset_options: dict | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Two window maps to blend for the image of ``shape`` at ``(top, left)`` in the window:
+    ``lit_b``'s differences from ``lit_a`` that cannot reach the image dropped, so that the
+    blend evolves only the box of those that can."""
+    from relume.levelset import blend_margin, differences_reaching
+
+    sigma = (levelset_options or {}).get("presmooth_sigma", DEFAULTS.level_sets.presmooth_sigma)
+    region = (slice(top, top + shape[0]), slice(left, left + shape[1]))
+    return lit_a, differences_reaching(lit_a, lit_b, region, blend_margin(sigma))
 
 
 def _edge_task(edge: tuple[int, int], inputs: dict):
@@ -258,7 +278,7 @@ def _edge_task(edge: tuple[int, int], inputs: dict):
     if window is None:
         lit_a, lit_b = maps.lit(a), maps.lit(b)
     else:
-        lit_a, lit_b = window.lit(a), window.lit(b)
+        lit_a, lit_b = window.pair(a, b, maps.image_shape[:2], inputs["levelset"])
     lit_k, highlight_k, info = midpoint_maps(lit_a, lit_b, maps.highlight[a],
                                              maps.highlight[b], inputs["flow"], inputs["levelset"],
                                              maps.flow_trust)

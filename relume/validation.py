@@ -237,13 +237,17 @@ def _sharpness_errors(triple, inputs: dict):
     of the executor)."""
     from relume.color import linear_to_srgb as encode, luminance
     from relume.levelset import blend_shadow_maps
+    from relume.upsampling import window_pair
 
     i, m, j, t = triple
     s = inputs
     lit, diffuse, directions = s["lit"], s["diffuse"], s["directions"]
     around, (top, left) = s["lit_around"]
     h, w = lit.shape[1:]
-    sharp = blend_shadow_maps(around[i], around[j], **s["levelset_options"])
+    lit_i, lit_j = around[i], around[j]
+    if around.shape[1:] != (h, w):
+        lit_i, lit_j = window_pair(lit_i, lit_j, top, left, (h, w), s["levelset_options"])
+    sharp = blend_shadow_maps(lit_i, lit_j, **s["levelset_options"])
     sharp = sharp[top:top + h, left:left + w].astype(np.float32)
     blurred = (lit[i].astype(np.float32) + sharp + lit[j]) / 3.0
     truth = encode(luminance(np.asarray(diffuse[m], np.float32)))

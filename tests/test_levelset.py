@@ -200,3 +200,19 @@ def test_rendered_cast_shadows_at_the_midpoint_direction():
     binary = max(iou(~(lit_i | lit_j) & plane, truth), iou(~(lit_i & lit_j) & plane, truth))
     assert info.converged and not info.vanished
     assert ls >= 0.85 and ls >= binary + 0.05
+
+
+def test_differences_that_cannot_reach_a_region_are_dropped_and_its_blend_kept() -> None:
+    from relume.levelset import blend_margin, differences_reaching
+
+    lit_i = np.ones((96, 160), bool)
+    lit_j = lit_i.copy()
+    lit_i[20:60, 10:40] = False           # a shadow that moves into the region
+    lit_j[20:60, 30:70] = False
+    lit_i[70:90, 120:150] = False         # one far from it
+    region = (slice(10, 70), slice(60, 100))
+    reduced = differences_reaching(lit_i, lit_j, region, blend_margin())
+    assert np.array_equal(reduced[:, :80], lit_j[:, :80])
+    assert np.array_equal(reduced[:, 110:], lit_i[:, 110:])
+    np.testing.assert_array_equal(blend_shadow_maps(lit_i, reduced)[region],
+                                  blend_shadow_maps(lit_i, lit_j)[region])

@@ -115,7 +115,7 @@ def test_one_tile_of_the_whole_image_is_the_paper_path(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("whole_image_fill, shadow_halo",
-                         [(False, 128), (True, 128), (False, 0)])
+                         [(False, 64), (True, 64), (False, 0)])
 def test_tiles_beyond_the_halo_stay_close_to_untiled(wide_field, untiled_images,
                                                      tmp_path: Path, whole_image_fill,
                                                      shadow_halo) -> None:
