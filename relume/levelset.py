@@ -326,7 +326,12 @@ def differences_reaching(lit_i: np.ndarray, lit_j: np.ndarray, region: tuple[sli
     over ``region`` :func:`blend_shadow_maps` of ``lit_i`` and the result is that of
     ``lit_i`` and ``lit_j`` but for the stopping rule, which averages over the evolved box;
     the box then spans only what reaches ``region`` (a spatial tile's crop inside its window,
-    :class:`relume.upsampling.ShadowWindow`)."""
+    :class:`relume.upsampling.ShadowWindow`).
+
+    References
+    ----------
+    Paper section 5.2 (level-set blending), on a spatial tile (issue 14).
+    """
     differ = np.asarray(lit_i, bool) != np.asarray(lit_j, bool)
     if not differ.any():
         return np.asarray(lit_j, bool)

@@ -422,7 +422,7 @@ def shadow_window(tile: Tile, inputs: dict, lit: np.ndarray, config: Config,
     the 64-px halo: its tiles of 256 px differed from the untiled run by 43.8 dB PSNR in the
     16-px band along their borders, 57.0 dB with a 64- or 128-px ring (``benchmarks/scale.py``,
     row ``tiled-vs-untiled-1mp``). Labelling the ring from the images instead of the untiled
-    run's maps changed that by less than 0.01 dB."""
+    run's maps changed that by less than 0.01 dB. Paper section 5.2 on a spatial tile."""
     from relume.segmentation import unfilled_shadow_maps
     from relume.upsampling import ShadowWindow
 

@@ -227,7 +227,7 @@ class ShadowWindow:
     lies in it at row ``top``, column ``left`` (a spatial tile's crop and the ring of its
     neighbours' pixels around it): level-set blends are made over the window and cropped, so
     that a front that travels further than the crop's halo is blended as in the whole image
-    (:mod:`relume.tiling`, ``tiling.shadow_halo``)."""
+    (paper section 5.2 on a spatial tile; :mod:`relume.tiling`, ``tiling.shadow_halo``)."""
 
     lit_packed: np.ndarray      # (k, H_w, ceil(W_w / 8)) uint8
     shape: tuple[int, int]      # (H_w, W_w)
@@ -261,7 +261,8 @@ def window_pair(lit_a: np.ndarray, lit_b: np.ndarray, top: int, left: int,
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Two window maps to blend for the image of ``shape`` at ``(top, left)`` in the window:
     ``lit_b``'s differences from ``lit_a`` that cannot reach the image dropped, so that the
-    blend evolves only the box of those that can."""
+    blend evolves only the box of those that can (paper section 5.2 on a spatial tile,
+    :func:`relume.levelset.differences_reaching`)."""
     from relume.levelset import blend_margin, differences_reaching
 
     sigma = (levelset_options or {}).get("presmooth_sigma", DEFAULTS.level_sets.presmooth_sigma)
