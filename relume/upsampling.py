@@ -246,28 +246,24 @@ class ShadowWindow:
 
     def pair(self, a: int, b: int, shape: tuple[int, int], levelset_options: dict | None = None
              ) -> tuple[np.ndarray, np.ndarray]:
-        """Maps ``a`` and ``b`` over the window, ``b``'s differences from ``a`` kept only where
-        they reach the image of ``shape`` (:func:`relume.levelset.differences_reaching`)."""
-        return window_pair(self.lit(a), self.lit(b), self.top, self.left, shape,
-                           levelset_options)
+        """Maps ``a`` and ``b`` over the window to blend for the image of ``shape``: ``b``'s
+        differences from ``a`` that cannot reach the image dropped, so that the blend evolves
+        only those that can (:func:`relume.levelset.differences_reaching`)."""
+        from relume.levelset import blend_margin, differences_reaching
+
+        sigma = (levelset_options or {}).get("presmooth_sigma",
+                                             DEFAULTS.level_sets.presmooth_sigma)
+        region = (slice(self.top, self.top + shape[0]), slice(self.left, self.left + shape[1]))
+        lit_a = self.lit(a)
+        return lit_a, differences_reaching(lit_a, self.lit(b), region, blend_margin(sigma))
+
+    def differ(self, a: int, b: int) -> bool:
+        """Whether maps ``a`` and ``b`` differ anywhere in the window."""
+        return bool((self.lit_packed[a] != self.lit_packed[b]).any())
 
     def crop(self, lit: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """The part of a window map ``lit`` that is the image of ``shape``."""
         return lit[self.top:self.top + shape[0], self.left:self.left + shape[1]]
-
-
-def window_pair(lit_a: np.ndarray, lit_b: np.ndarray, top: int, left: int,
-                shape: tuple[int, int], levelset_options: dict | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Two window maps to blend for the image of ``shape`` at ``(top, left)`` in the window:
-    ``lit_b``'s differences from ``lit_a`` that cannot reach the image dropped, so that the
-    blend evolves only the box of those that can (paper section 5.2 on a spatial tile,
-    :func:`relume.levelset.differences_reaching`)."""
-    from relume.levelset import blend_margin, differences_reaching
-
-    sigma = (levelset_options or {}).get("presmooth_sigma", DEFAULTS.level_sets.presmooth_sigma)
-    region = (slice(top, top + shape[0]), slice(left, left + shape[1]))
-    return lit_a, differences_reaching(lit_a, lit_b, region, blend_margin(sigma))
 
 
 def _edge_task(edge: tuple[int, int], inputs: dict):
@@ -413,10 +409,7 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
             t_range=synthesis.sharp_trust_t_range,
             min_opposition=synthesis.sharp_trust_min_opposition,
             reconstruct_options=synthesis.fit_options(), levelset_options=level_sets,
-            executor=executor, lit_around=None if shadow_window is None else (
-                unpack_shadow_maps(shadow_window.lit_packed[:field.n],
-                                   (field.n,) + shadow_window.shape),
-                (shadow_window.top, shadow_window.left)))
+            executor=executor, shadow_window=shadow_window)
     return maps
 
 

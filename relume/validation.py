@@ -26,8 +26,8 @@ from relume.executor import Executor, SerialExecutor
 from relume.reconstruction import reconstruct
 from relume.sphere import normalize, triangulate
 
-__all__ = ["highlight_flow_trust", "shadow_trust_triples", "sharp_shadow_trust", "trust",
-           "validation_error_sums", "validation_triples"]
+__all__ = ["highlight_flow_trust", "sharp_shadow_trust", "trust", "validation_error_sums",
+           "validation_triples"]
 
 _FLOW, _SYNTH = DEFAULTS.flow, DEFAULTS.synthesis
 
@@ -237,18 +237,17 @@ def _sharpness_errors(triple, inputs: dict):
     of the executor)."""
     from relume.color import linear_to_srgb as encode, luminance
     from relume.levelset import blend_shadow_maps
-    from relume.upsampling import window_pair
 
     i, m, j, t = triple
     s = inputs
-    lit, diffuse, directions = s["lit"], s["diffuse"], s["directions"]
-    around, (top, left) = s["lit_around"]
-    h, w = lit.shape[1:]
-    lit_i, lit_j = around[i], around[j]
-    if around.shape[1:] != (h, w):
-        lit_i, lit_j = window_pair(lit_i, lit_j, top, left, (h, w), s["levelset_options"])
-    sharp = blend_shadow_maps(lit_i, lit_j, **s["levelset_options"])
-    sharp = sharp[top:top + h, left:left + w].astype(np.float32)
+    lit, diffuse, directions, window = s["lit"], s["diffuse"], s["directions"], s["window"]
+    if window is None:
+        sharp = blend_shadow_maps(lit[i], lit[j], **s["levelset_options"])
+    else:
+        shape = lit.shape[1:]
+        sharp = window.crop(blend_shadow_maps(*window.pair(i, j, shape, s["levelset_options"]),
+                                              **s["levelset_options"]), shape)
+    sharp = sharp.astype(np.float32)
     blurred = (lit[i].astype(np.float32) + sharp + lit[j]) / 3.0
     truth = encode(luminance(np.asarray(diffuse[m], np.float32)))
     sbar = s["sbar"].copy()   # the inputs are shared by all tasks, so read-only
@@ -256,17 +255,6 @@ def _sharpness_errors(triple, inputs: dict):
     recos = reconstruct(directions[m], np.array([i, j, i]), np.array([1.0 - t, t, 0.0]),
                         [sharp, blurred], sbar, diffuse, directions, **s["options"])
     return [np.abs(encode(luminance(reco.image)) - truth) for reco in recos]
-
-
-def shadow_trust_triples(directions: np.ndarray, lit: np.ndarray, *, full_sphere: bool = False,
-                         min_opposition: float = _SYNTH.sharp_trust_min_opposition,
-                         t_range: tuple[float, float] = _SYNTH.sharp_trust_t_range
-                         ) -> list[tuple[int, int, int, float]]:
-    """The validation triples :func:`sharp_shadow_trust` counts: those of
-    :func:`validation_triples` whose two neighbours' shadow maps ``lit`` differ somewhere."""
-    return [tr for tr in validation_triples(directions, full_sphere=full_sphere,
-                                            min_opposition=min_opposition, t_range=t_range)
-            if (lit[tr[0]] != lit[tr[2]]).any()]
 
 
 def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndarray,
@@ -278,8 +266,7 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
                        t_range: tuple[float, float] = _SYNTH.sharp_trust_t_range,
                        executor: Executor | None = None, reconstruct_options: dict | None = None,
                        min_opposition: float = _SYNTH.sharp_trust_min_opposition,
-                       levelset_options: dict | None = None, lit_around=None,
-                       triples: list | None = None) -> np.ndarray:
+                       levelset_options: dict | None = None, shadow_window=None) -> np.ndarray:
     """Where this capture's shadow maps are precise enough to be used without the blur.
 
     The paper mixes the two hypotheses with ``Sbar_k``, the mean shadow map of the 10 nearest
@@ -317,15 +304,12 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
     min_opposition : float, how nearly opposite the neighbours of ``m`` must lie
         (:func:`validation_triples`).
     levelset_options : dict, keyword arguments of :func:`relume.levelset.blend_shadow_maps`.
-    lit_around : optional ``(lit_window, (top, left))``: the shadow maps over a larger window
-        that holds these (at row ``top``, column ``left`` of it), for a spatial tile. The
-        level-set blends are made there and cropped: a blend's fronts meet half way between
+    shadow_window : optional :class:`relume.upsampling.ShadowWindow` of ``lit`` and a ring
+        around it, for a spatial tile. The level-set blends are made there and cropped: a blend's fronts meet half way between
         the two maps' boundaries, so a pixel's blend depends on boundaries as far away as the
         shadow moves between ``i`` and ``j``, twice the capture's spacing
-        (:func:`relume.tiling.shadow_window`).
-    triples : optional list of ``(i, m, j, t)``, the validation triples to count (default: those
-        of :func:`validation_triples` whose two maps differ somewhere in ``lit``, or in the
-        window of ``lit_around`` when that is given).
+        (:func:`relume.tiling.shadow_window`). The triples counted are then those whose
+        two maps differ somewhere in the window.
 
     Returns
     -------
@@ -335,10 +319,14 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
     ----------
     Our addition to paper 6.1 (reconstruction based on shadow maps).
     """
-    if triples is None:
-        triples = shadow_trust_triples(directions, lit if lit_around is None else lit_around[0],
-                                       full_sphere=full_sphere, min_opposition=min_opposition,
-                                       t_range=t_range)
+    def differ(i: int, j: int) -> bool:
+        if shadow_window is None:
+            return bool((lit[i] != lit[j]).any())
+        return shadow_window.differ(i, j)
+
+    triples = [tr for tr in validation_triples(directions, full_sphere=full_sphere,
+                                               min_opposition=min_opposition, t_range=t_range)
+               if differ(tr[0], tr[2])]
     shape = np.asarray(lit[0]).shape
     if not triples:
         return np.zeros(shape, np.float32)
@@ -349,7 +337,7 @@ def sharp_shadow_trust(directions: np.ndarray, lit: np.ndarray, diffuse: np.ndar
              directions=np.asarray(directions, np.float64),
              options=dict(reconstruct_options or {}),
              levelset_options=dict(levelset_options or {}),
-             lit_around=lit_around or (np.asarray(lit, bool), (0, 0))),
+             window=shadow_window),
         shape=shape, sigma=sigma, executor=executor)
     return trust(e_blur, e_sharp, sharpness=sharpness, margin=margin,
                  floor=evidence * len(triples), no_evidence=0.0)
