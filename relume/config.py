@@ -722,6 +722,11 @@ class TilingConfig(Section):
         16-px band along the tile borders is 43.8 dB PSNR from the untiled run at its worst
         image with 0 (the crop alone; 320 s), 57.0 dB with 64 (390 s) and with 128 (445 s;
         docs/decisions.md, "spatial tiles"). Default 64.
+    validation_ring : whether the sharp-shadow validation
+        (``relume.validation.sharp_shadow_trust``) blends its shadow maps over the same window
+        as the dense maps (true, the default) or over the tile's crop alone (false: it then
+        costs what it cost before the ring, and a tile's trust can differ from the untiled
+        run's where shadows cross its crop's edge). Ignored when ``shadow_halo`` is 0.
     """
 
     key: ClassVar[str] = "tiling"
@@ -730,6 +735,7 @@ class TilingConfig(Section):
     halo: int = setting(64, 0)
     whole_image_fill: bool = setting(False)
     shadow_halo: int = setting(64, 0)
+    validation_ring: bool = setting(True)
 
     def __post_init__(self) -> None:
         super().__post_init__()

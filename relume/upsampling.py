@@ -370,8 +370,9 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
         of a 640 x 640, 60-light crop).
     shadow_window : optional :class:`ShadowWindow` of ``seg.lit`` and a ring around it (a
         spatial tile's, :func:`relume.tiling.shadow_window`): the level-set blends of the maps
-        and of the sharp-shadow validation are made over the window, and the validation counts
-        the triples whose maps differ in it.
+        are made over the window, and so are those of the sharp-shadow validation when
+        ``config.tiling.validation_ring`` (it then counts the triples whose maps differ in
+        the window; else it works on the crop alone).
 
     Returns
     -------
@@ -409,7 +410,8 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
             t_range=synthesis.sharp_trust_t_range,
             min_opposition=synthesis.sharp_trust_min_opposition,
             reconstruct_options=synthesis.fit_options(), levelset_options=level_sets,
-            executor=executor, shadow_window=shadow_window)
+            executor=executor,
+            shadow_window=shadow_window if config.tiling.validation_ring else None)
     return maps
 
 

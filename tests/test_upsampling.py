@@ -232,3 +232,45 @@ def test_a_shadow_window_blends_a_crop_as_the_whole_image_does() -> None:
     assert np.array_equal(windowed.lit_all(), expected)
     assert len(window.lit_packed) == len(whole.directions)   # the window grew with the maps
     assert not np.array_equal(alone.lit_all(), expected)     # what the window is for
+
+
+def test_the_validation_ring_switch_keeps_the_windowed_maps_and_crops_the_validation() -> None:
+    """``tiling.validation_ring`` false: the dense maps are still blended over the tile's
+    window, and the sharp-shadow trust is the one validated on the crop alone."""
+    from types import SimpleNamespace
+
+    from relume.blurred_shadows import measured_blurred_shadows
+    from relume.config import DEFAULTS
+    from relume.field import ReflectanceField
+
+    directions, lit = _far_moving_shadows()
+    rows, cols = slice(48, 112), slice(48, 112)
+    crop = lit[:, rows, cols]
+    diffuse = np.repeat((0.1 + 0.7 * crop)[..., None], 3, axis=3).astype(np.float32)
+    field = ReflectanceField(diffuse, directions, [f"{i}.png" for i in range(len(crop))])
+
+    def fitted(validation_ring: bool):
+        config = DEFAULTS.with_overrides({"levels": 1, "flow.trust_check": False,
+                                          "tiling.validation_ring": validation_ring})
+        seg = SimpleNamespace(lit=crop, diffuse=diffuse,
+                              highlight=np.zeros_like(diffuse))
+        window = up.ShadowWindow.of(lit, rows.start, cols.start)
+        return up.upsample_segmentation(field, seg, config, shadow_window=window), config
+
+    ring, _ = fitted(True)
+    cropped, config = fitted(False)
+    whole = upsample_maps(directions, lit, np.zeros(lit.shape + (1,), np.float32), levels=1)
+    assert np.array_equal(cropped.lit_all(), whole.lit_all()[:, rows, cols])
+    assert np.array_equal(cropped.lit_all(), ring.lit_all())
+    synthesis = config.synthesis
+    on_the_crop = validation.sharp_shadow_trust(
+        directions, crop, diffuse,
+        measured_blurred_shadows(cropped, neighbours=synthesis.shadow_blur_neighbours),
+        sigma=synthesis.sharp_trust_sigma, sharpness=synthesis.sharp_trust_sharpness,
+        margin=synthesis.sharp_trust_margin, evidence=synthesis.sharp_trust_evidence,
+        t_range=synthesis.sharp_trust_t_range,
+        min_opposition=synthesis.sharp_trust_min_opposition,
+        reconstruct_options=synthesis.fit_options(),
+        levelset_options=config.level_sets.options())
+    assert np.array_equal(cropped.shadow_trust, on_the_crop)
+    assert not np.array_equal(cropped.shadow_trust, ring.shadow_trust)
