@@ -33,6 +33,7 @@ a :class:`relume.errors.ConfigError` naming the dotted key, the value and what i
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import numbers
@@ -152,7 +153,7 @@ class Section:
     key: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
+        hints = _type_hints(type(self))
         for f in fields(self):
             dotted = f"{self.key}.{f.name}" if self.key else f.name
             object.__setattr__(self, f.name, _checked(dotted, getattr(self, f.name),
@@ -1087,8 +1088,16 @@ class Config(Section):
         return type(self).from_dict(values)
 
 
+@functools.cache
+def _type_hints(cls) -> dict[str, typing.Any]:
+    """``typing.get_type_hints`` of a configuration class, once per class: resolving the
+    annotations took most of the 30 ms of building a configuration, which a tiled model's
+    frame pays for every tile it reads."""
+    return typing.get_type_hints(cls)
+
+
 def _section_types(cls) -> dict[str, type]:
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     return {f.name: hints[f.name] for f in fields(cls)
             if isinstance(hints[f.name], type) and issubclass(hints[f.name], Section)}
 
