@@ -39,11 +39,18 @@ and over the :data:`BORDER_BAND` px band along every internal tile border; it wr
 At the end: the issue's targets where their rows exist, and the projected cluster time of
 50 MP x 100 lights at ``--levels 2`` on 16 workers (:func:`projection`).
 
+``--first-tiles K`` stops every tiled run once ``K`` tiles are done (interrupted as Ctrl-C
+would) and projects the whole run from them (:class:`FirstTiles`): the 24 MP row takes about
+2 h, longer than a working session can spend on one measurement. It is cached as
+``out/scale/<row>-firstK.json``, with each finished tile's stage seconds, and stays out of the
+table; two configurations compare tile by tile on the same first tiles.
+
     python benchmarks/scale.py --list
     python benchmarks/scale.py --rows analytic-1mp-w1,analytic-1mp-w2,analytic-1mp-cluster2
     python benchmarks/scale.py                      # the table of the cached rows only
     python benchmarks/scale.py --rows analytic-1mp-w1 --megapixels 0.05 --lights 20 \\
         --out /tmp/scale-test                       # a quick check of the harness
+    python benchmarks/scale.py --rows analytic-24mp-w2 --first-tiles 24   # about 35 minutes
 """
 
 from __future__ import annotations
@@ -77,6 +84,9 @@ RENDER_LIGHTS_AT_ONCE = 6
 COMPARED_TILE_SIZE = 256               # a multiple of 64 (tiling.tile_size); 1 MP -> 5 x 4 tiles
 BORDER_BAND = 16                       # px: 8 on each side of a tile border
 POLL_SECONDS = 0.2
+#: Seconds an interrupted run (``--first-tiles``) gets to stop before it is killed: a worker
+#: in a numba kernel sees the interrupt only when the kernel returns.
+STOP_GRACE_SECONDS = 60.0
 STAGES = ("context", "segmentation", "maps", "mixing", "synthesis")
 PER_LIGHT_STAGES = ("context", "segmentation")
 GIB = 2.0 ** 30
@@ -343,11 +353,19 @@ class MemoryPeaks:
                 "workers_seen": len(self.workers), "samples": self.samples}
 
 
-def run_measured(command: list[str], log: Path, extra_pids: list[int]) -> dict:
+def run_measured(command: list[str], log: Path, extra_pids: list[int],
+                 stop_when=None) -> dict:
     """Run ``command`` (stdout and stderr into ``log``), polling its memory; the exit status,
     wall seconds, peaks and the kernel's largest single-process peak (``wait4``'s
-    ``ru_maxrss``: the CLI or one of its finished children)."""
+    ``ru_maxrss``: the CLI or one of its finished children). ``stop_when(elapsed)``, asked at
+    every poll, may end the run early: the CLI is interrupted (SIGINT, as Ctrl-C would; its
+    work folder stays for ``--resume``), whatever is left of it killed after
+    :data:`STOP_GRACE_SECONDS`, and the result says ``"stopped": True`` with the wall
+    seconds up to the interrupt."""
+    import signal
+
     log.parent.mkdir(parents=True, exist_ok=True)
+    stopped_at = None
     with log.open("w") as out:
         start = time.perf_counter()
         process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
@@ -357,11 +375,34 @@ def run_measured(command: list[str], log: Path, extra_pids: list[int]) -> dict:
             if pid:
                 break
             peaks.sample()
+            elapsed = time.perf_counter() - start
+            if stopped_at is None and stop_when is not None and stop_when(elapsed):
+                stopped_at = elapsed
+                process.send_signal(signal.SIGINT)
+            elif stopped_at is not None and elapsed > stopped_at + STOP_GRACE_SECONDS:
+                kill_tree(process.pid)
             time.sleep(POLL_SECONDS)
-        wall = time.perf_counter() - start
+        wall = time.perf_counter() - start if stopped_at is None else stopped_at
     process.returncode = os.waitstatus_to_exitcode(status)
     return {"returncode": process.returncode, "wall_seconds": wall,
+            "stopped": stopped_at is not None,
             "kernel_max_rss_bytes": usage.ru_maxrss * 1024, **peaks.facts()}
+
+
+def kill_tree(pid: int) -> None:
+    """SIGKILL to a process and its descendants (without reaping them)."""
+    import psutil
+
+    try:
+        root = psutil.Process(pid)
+        processes = root.children(recursive=True) + [root]
+    except psutil.Error:
+        return
+    for process in processes:
+        try:
+            process.kill()
+        except psutil.Error:
+            pass
 
 
 STAGE_LINE = re.compile(r"^\s*(" + "|".join(STAGES) + r")\s*:?\s+([0-9]+(?:\.[0-9]+)?) s\b(.*)$",
@@ -444,7 +485,8 @@ def measure_run(row: RowSpec, capture: Path, output: Path, log: Path, args,
                                    args.cli_args.split() if args.cli_args else [])
         print(f"  $ {' '.join(command[1:])}", file=sys.stderr)
         load_before = os.getloadavg()
-        run = run_measured(command, log, extra_pids)
+        watch = FirstTiles(output, args.first_tiles) if args.first_tiles else None
+        run = run_measured(command, log, extra_pids, stop_when=watch)
     finally:
         if client is not None:
             client.close()
@@ -454,6 +496,12 @@ def measure_run(row: RowSpec, capture: Path, output: Path, log: Path, args,
     result = {"command": command[1:], "load_before": load_before, "load_after": os.getloadavg(),
               "tile_size": args.tile_size if tile_size is None else tile_size,
               **run, **parse_stages(text)}
+    if watch is not None and run["stopped"]:
+        result.update(watch.projection(capture, row.workers, command))
+        if not (keep or args.keep_outputs):
+            shutil.rmtree(output, ignore_errors=True)
+            shutil.rmtree(work_folder_of(output), ignore_errors=True)
+        return result
     if run["returncode"] != 0:
         result["log_tail"] = text[-3000:]
         print(f"  failed (exit {run['returncode']}); the end of {log}:\n{text[-1500:]}",
@@ -464,6 +512,115 @@ def measure_run(row: RowSpec, capture: Path, output: Path, log: Path, args,
     if not (keep or args.keep_outputs):
         shutil.rmtree(output, ignore_errors=True)
     return result
+
+
+def work_folder_of(output: Path) -> Path:
+    """The work folder a tiled ``relume upsample`` keeps beside ``output`` while it runs."""
+    from relume.outputs import work_folder
+
+    return work_folder(output)
+
+
+def finished_tiles(output: Path) -> dict[int, dict]:
+    """The records of the tiles a tiled run writing ``output`` has finished so far, by tile
+    index (what ``--resume`` skips): each with the worker seconds of its stages."""
+    from relume.tiling import TILE_RESULTS
+
+    folder = work_folder_of(output) / TILE_RESULTS
+    records = {}
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        records[int(record["index"])] = record
+    return records
+
+
+class FirstTiles:
+    """``--first-tiles K``: stop a tiled run once ``K`` tiles are done, and project the whole
+    run from them (a 24 MP row takes about 2 h, more than a working session can spare).
+
+    The stop rule of :func:`run_measured`; :meth:`projection` then gives each stage's worker
+    seconds of the whole image as those of the finished tiles scaled by the crop pixels (tile
+    and halo) of every tile against theirs, and the wall time as the seconds before the first
+    tile started (decoding the capture and the whole-image context) plus that sum over the
+    workers."""
+
+    def __init__(self, output: Path, count: int) -> None:
+        self.output, self.count = output, count
+        self.tiles_started: float | None = None
+
+    def __call__(self, elapsed: float) -> bool:
+        from relume.tiling import TILE_RESULTS
+
+        if self.tiles_started is None and (work_folder_of(self.output) / TILE_RESULTS).is_dir():
+            self.tiles_started = elapsed
+        return len(finished_tiles(self.output)) >= self.count
+
+    def projection(self, capture: Path, workers: int, command: list[str]) -> dict:
+        """The finished tiles' records and the projection of the whole run (module
+        docstring of this class)."""
+        from relume.tiling import tile_grid
+
+        made = json.loads((capture / "capture.json").read_text())
+        records = finished_tiles(self.output)
+        tiles = tile_grid(made["height"], made["width"], *run_tiling(command))
+        pixels = {t.index: (t.crop[0].stop - t.crop[0].start) * (t.crop[1].stop - t.crop[1].start)
+                  for t in tiles}
+        done = [i for i in records if i in pixels]
+        scale = sum(pixels.values()) / max(sum(pixels[i] for i in done), 1)
+        stages = {stage: scale * sum(records[i]["seconds"].get(stage, 0.0) for i in done)
+                  for stage in ("segmentation", "maps", "mixing", "synthesis")}
+        before = self.tiles_started or 0.0
+        return {"first_tiles": len(done), "tiles_total": len(tiles),
+                "tile_records": {str(i): records[i]["seconds"] for i in sorted(done)},
+                "seconds_before_tiles": before,
+                "projected_stage_worker_seconds": stages,
+                "projected_wall_seconds": before + sum(stages.values()) / workers}
+
+
+def first_tiles_line(result: dict) -> str:
+    """What a ``--first-tiles`` run measured and projects, in one line."""
+    stages = result["projected_stage_worker_seconds"]
+    return (f"stopped after {result['first_tiles']} of {result['tiles_total']} tiles at "
+            f"{result['wall_seconds']:.0f} s ({result['seconds_before_tiles']:.0f} s before the "
+            f"first tile); projected: segmentation {stages['segmentation']:.0f}, maps "
+            f"{stages['maps']:.0f}, synthesis {stages['synthesis']:.0f} worker s, "
+            f"{result['projected_wall_seconds']:.0f} s = "
+            f"{result['projected_wall_seconds'] / 3600:.2f} h in all")
+
+
+def compare_first_tiles(paths: list[Path]) -> list[str]:
+    """Lines comparing ``--first-tiles`` records stage by stage, on the tiles they all
+    finished (the same tiles, so the same pixels: a paired comparison)."""
+    records = [json.loads(Path(p).read_text()) for p in paths]
+    common = sorted(set.intersection(*(set(r["tile_records"]) for r in records)), key=int)
+    lines = [f"{len(common)} tiles finished by all: {', '.join(common)}"]
+    for stage in ("segmentation", "maps", "synthesis"):
+        sums = [sum(r["tile_records"][t].get(stage, 0.0) for t in common) for r in records]
+        lines.append(f"{stage}: " + ", ".join(f"{Path(p).stem} {v:.1f}" for p, v in zip(paths, sums))
+                     + " worker s" + "".join(f"; x{v / sums[0]:.3f}" for v in sums[1:]))
+    for path, record in zip(paths, records):
+        lines.append(f"{Path(path).stem} ({record['commit'][:10]}, "
+                     f"{' '.join(record['command'][-2:]) if '--config' in record['command'] else 'defaults'}): "
+                     f"{first_tiles_line(record)}")
+    return lines
+
+
+def run_tiling(command: list[str]) -> tuple[int, int]:
+    """The tile size and halo a ``relume upsample`` command line runs with: its ``--config``
+    file over the defaults, then its ``--tile-size``."""
+    from relume.config import DEFAULTS, Config
+
+    config = DEFAULTS
+    if "--config" in command:
+        config = Config.from_dict(json.loads(Path(command[command.index("--config") + 1])
+                                             .read_text()))
+    size = config.tiling.tile_size
+    if "--tile-size" in command:
+        size = int(command[command.index("--tile-size") + 1])
+    return int(size), int(config.tiling.halo)
 
 
 def start_cluster(workers: int):
@@ -615,10 +772,13 @@ def run_row(row: RowSpec, out: Path, args) -> dict | None:
                           "usable_cpus": len(os.sched_getaffinity(0)),
                           "python": platform.python_version()},
               "debug": bool(args.megapixels or args.lights), **result}
-    path = out / f"{row.name}.json"
+    path = out / (f"{row.name}-first{args.first_tiles}.json" if args.first_tiles
+                  else f"{row.name}.json")
     path.write_text(json.dumps(record, indent=1, default=float) + "\n")
     print(f"  {row.name}: exit {result['returncode']}, {result['wall_seconds']:.1f} s -> {path}",
           file=sys.stderr)
+    if "projected_wall_seconds" in result:
+        print(f"  {row.name}: {first_tiles_line(result)}", file=sys.stderr)
     return record
 
 
@@ -856,7 +1016,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="pass --tile-size to every run (default: the CLI's own)")
     parser.add_argument("--cli-args", default="", help="more options for every upsample run")
     parser.add_argument("--keep-outputs", action="store_true", help="keep the dense stores")
+    parser.add_argument("--first-tiles", type=int, default=None, metavar="K",
+                        help="stop each tiled run after K tiles and project the whole run from "
+                             "them (cached as out/scale/ROW-firstK.json, not in the table)")
+    parser.add_argument("--compare-first", default="", metavar="A.json,B.json",
+                        help="compare --first-tiles records tile by tile, then exit")
     args = parser.parse_args(argv)
+    if args.compare_first:
+        print("\n".join(compare_first_tiles([Path(p) for p in args.compare_first.split(",")])))
+        return 0
     if args.list:
         for row in ROWS.values():
             print(f"{row.name:<24} {row.capture.name:<28} "
@@ -872,7 +1040,7 @@ def main(argv: list[str] | None = None) -> int:
     failed = False
     for name in names:
         record = run_row(debug_row(ROWS[name], args.megapixels, args.lights), args.out, args)
-        failed |= record is not None and record["returncode"] != 0
+        failed |= record is not None and record["returncode"] != 0 and not record.get("stopped")
     results = load_results(args.out)
     print("\n".join(table_lines(results)))
     print("* seconds summed over the tiles (worker seconds), else wall seconds")
