@@ -485,7 +485,10 @@ def measure_run(row: RowSpec, capture: Path, output: Path, log: Path, args,
                                    args.cli_args.split() if args.cli_args else [])
         print(f"  $ {' '.join(command[1:])}", file=sys.stderr)
         load_before = os.getloadavg()
-        watch = FirstTiles(output, args.first_tiles) if args.first_tiles else None
+        watch = None
+        if args.first_tiles:   # a killed run's work folder would count its tiles as done
+            shutil.rmtree(work_folder_of(output), ignore_errors=True)
+            watch = FirstTiles(output, args.first_tiles)
         run = run_measured(command, log, extra_pids, stop_when=watch)
     finally:
         if client is not None:
