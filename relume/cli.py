@@ -927,8 +927,8 @@ def fit_command(capture, output, levels, no_priors, tile_size, memory_limit, res
         else:
             if scheduler is None:
                 workers = tile_workers(field.n, field.shape[2], config, workers)
-            echo_tile_estimate(field, config, workers)
             with executor_for(config, workers, backend, start_method, scheduler) as executor:
+                echo_tile_estimate(field, config, executor.workers)
                 model = fit_tiled(field, output, config, executor=executor, resume=resume,
                                   overwrite=overwrite, progress=True,
                                   echo=lambda line: click.echo(line, err=True))
@@ -995,11 +995,12 @@ def run_upsample(field, output, config, resume, overwrite, model, execution) -> 
                        "for EXR images)", err=True)
     check_free_space(output, *disk_estimate(field, config))
     workers, backend, start_method, scheduler = execution
-    if model is None and config.tiling.tiles_image(*field.shape[:2]):
-        if scheduler is None:
-            workers = tile_workers(field.n, field.shape[2], config, workers)
-        echo_tile_estimate(field, config, workers)
+    tiled = model is None and config.tiling.tiles_image(*field.shape[:2])
+    if tiled and scheduler is None:
+        workers = tile_workers(field.n, field.shape[2], config, workers)
     with executor_for(config, workers, backend, start_method, scheduler) as executor:
+        if tiled:
+            echo_tile_estimate(field, config, executor.workers)
         run(field, output, config, resume=resume, overwrite=overwrite, progress=True,
             echo=lambda line: click.echo(line, err=True), executor=executor, model=model)
 
@@ -1028,14 +1029,15 @@ def parse_memory_size(text: str) -> int:
     return max(1, int(float(match.group(1)) * MEMORY_UNITS[match.group(2).upper()]))
 
 
-def echo_tile_estimate(field, config, workers) -> None:
+def echo_tile_estimate(field, config, workers: int) -> None:
     """Say before a tiled run how it is split and how much memory its tiles need (issue 14,
-    item 5): the estimate depends on the tile size and the tiles at once, not the image."""
+    item 5): the estimate depends on the tile size and the tiles at once (``workers``, the
+    executor's: on a dask cluster its worker threads), not the image."""
     from relume.memory import GIB
     from relume.tiling import tile_count, tile_memory_bytes
 
     each = tile_memory_bytes(field.n, field.shape[2], config)
-    at_once = workers if isinstance(workers, int) and workers > 0 else 1
+    at_once = max(int(workers), 1)
     click.echo(f"tiles: {tile_count(*field.shape[:2], config)} of "
                f"{config.tiling.tile_size} px with a {config.tiling.halo} px halo; about "
                f"{each / GIB:.1f} GiB each, {at_once} at once: about "

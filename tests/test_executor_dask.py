@@ -82,10 +82,13 @@ def digest(folder: Path) -> dict[str, str]:
             for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def upsampled(capture: Path, out: Path, *options: str) -> dict[str, str]:
+def upsampled(capture: Path, out: Path, *options: str, said: list | None = None
+              ) -> dict[str, str]:
     args = ["upsample", str(capture), "-o", str(out), "--levels", "1", "--no-priors", *options]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
+    if said is not None:
+        said.append(result.output)
     return digest(out)
 
 
@@ -116,8 +119,10 @@ def test_tiled_upsample_on_a_local_cluster_gives_the_same_bytes(cluster, tmp_pat
     tiles = ("--tile-size", "64", "--format", "exr")
     before = chunks_computed(cluster)
     serial = upsampled(capture, tmp_path / "serial", "--executor", "serial", *tiles)
+    said = []
     clustered = upsampled(capture, tmp_path / "cluster", "--scheduler", cluster.scheduler_address,
-                          *tiles)
+                          *tiles, said=said)
+    assert "2 at once" in said[0]    # the estimate counts the cluster's workers
     assert len(serial) > 2 * 10 and "field.json" in serial
     assert clustered == serial
     assert chunks_computed(cluster) >= before + 3     # the three tiles ran on the cluster
