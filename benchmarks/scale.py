@@ -557,9 +557,10 @@ class FirstTiles:
     def __call__(self, elapsed: float) -> bool:
         from relume.tiling import TILE_RESULTS
 
-        if self.tiles_started is None and (work_folder_of(self.output) / TILE_RESULTS).is_dir():
+        folder = work_folder_of(self.output) / TILE_RESULTS
+        if self.tiles_started is None and folder.is_dir():
             self.tiles_started = elapsed
-        return len(finished_tiles(self.output)) >= self.count
+        return folder.is_dir() and len(list(folder.glob("*.json"))) >= self.count
 
     def projection(self, capture: Path, workers: int, command: list[str]) -> dict:
         """The finished tiles' records and the projection of the whole run (module

@@ -524,6 +524,15 @@ class SynthesisConfig(Section):
                             "irls_iterations", "max_gain", "bandwidth", "huber_k", "tukey_c",
                             "slope_ridge", "spread_limit", "irls_tolerance")
 
+    def sharp_trust_options(self) -> dict:
+        """The keyword arguments of :func:`relume.validation.sharp_shadow_trust` that this
+        section sets (the reconstructions' SH fit among them)."""
+        return dict(sigma=self.sharp_trust_sigma, sharpness=self.sharp_trust_sharpness,
+                    margin=self.sharp_trust_margin, evidence=self.sharp_trust_evidence,
+                    t_range=self.sharp_trust_t_range,
+                    min_opposition=self.sharp_trust_min_opposition,
+                    reconstruct_options=self.fit_options())
+
 
 @dataclass(frozen=True)
 class PriorsConfig(Section):
@@ -1091,8 +1100,8 @@ class Config(Section):
 @functools.cache
 def _type_hints(cls) -> dict[str, typing.Any]:
     """``typing.get_type_hints`` of a configuration class, once per class: resolving the
-    annotations took most of the 30 ms of building a configuration, which a tiled model's
-    frame pays for every tile it reads."""
+    annotations took 7 of the 8 ms of building a configuration, which a tiled model's frame
+    pays for every tile it reads."""
     return typing.get_type_hints(cls)
 
 

@@ -405,12 +405,7 @@ def upsample_segmentation(field: ReflectanceField, seg, config: Config, *,
         sbar = measured_blurred_shadows(maps, neighbours=synthesis.shadow_blur_neighbours)
         maps.shadow_trust = sharp_shadow_trust(
             field.directions, seg.lit, seg.diffuse, sbar, full_sphere=field.full_sphere,
-            sigma=synthesis.sharp_trust_sigma, sharpness=synthesis.sharp_trust_sharpness,
-            margin=synthesis.sharp_trust_margin, evidence=synthesis.sharp_trust_evidence,
-            t_range=synthesis.sharp_trust_t_range,
-            min_opposition=synthesis.sharp_trust_min_opposition,
-            reconstruct_options=synthesis.fit_options(), levelset_options=level_sets,
-            executor=executor,
+            **synthesis.sharp_trust_options(), levelset_options=level_sets, executor=executor,
             shadow_window=shadow_window if config.tiling.validation_ring else None)
     return maps
 

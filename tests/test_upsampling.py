@@ -266,11 +266,6 @@ def test_the_validation_ring_switch_keeps_the_windowed_maps_and_crops_the_valida
     on_the_crop = validation.sharp_shadow_trust(
         directions, crop, diffuse,
         measured_blurred_shadows(cropped, neighbours=synthesis.shadow_blur_neighbours),
-        sigma=synthesis.sharp_trust_sigma, sharpness=synthesis.sharp_trust_sharpness,
-        margin=synthesis.sharp_trust_margin, evidence=synthesis.sharp_trust_evidence,
-        t_range=synthesis.sharp_trust_t_range,
-        min_opposition=synthesis.sharp_trust_min_opposition,
-        reconstruct_options=synthesis.fit_options(),
-        levelset_options=config.level_sets.options())
+        **synthesis.sharp_trust_options(), levelset_options=config.level_sets.options())
     assert np.array_equal(cropped.shadow_trust, on_the_crop)
     assert not np.array_equal(cropped.shadow_trust, ring.shadow_trust)
