@@ -17,9 +17,13 @@ workers (:class:`scale.MemoryPeaks`):
 
 From the frames' wall time per tile it projects the point-light frame of a 24 MP capture
 (108 tiles of 512 px) on the same 2 workers; the issue's target is <= 15 s and <= 2 GB.
+``--replicate 24`` measures that frame instead: the frames are rendered from a 24.6 MP model
+(5900 x 4169, 108 tiles) assembled from the fitted 6 MP model by repeating its interior tiles
+(:func:`replicate_model`: hard links, no fit, no disk), each tile of which does the work of
+one of the fitted tiles.
 
     python benchmarks/tiled_model.py [--check] [--megapixels 6] [--frames-only]
-                                     [--out out/tiled_model]
+                                     [--replicate 24] [--out out/tiled_model]
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -66,10 +71,16 @@ def main() -> None:
                         help="also upsample the capture and compare the frames with it")
     parser.add_argument("--megapixels", type=float, default=1.0,
                         help="the analytic capture's size (scale.py's cache: 1 or 6 MP)")
+    parser.add_argument("--replicate", type=float, metavar="MP",
+                        help="time the frames on a model of about MP megapixels assembled "
+                             "from the fitted one by repeating its interior tiles "
+                             "(replicate_model; needs --megapixels 6)")
     parser.add_argument("--frames-only", action="store_true",
                         help="time the frames of the model an earlier run fitted under --out "
                              "(its fit figures are reprinted from that run's JSON)")
     args = parser.parse_args()
+    if args.check and args.replicate:
+        parser.error("--check compares with the upsampled capture: not for a --replicate model")
     from relume.capture import parse_lp
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -86,6 +97,9 @@ def main() -> None:
                                    "--workers", 2, "--overwrite"), args.out / "fit.log")
         fit.update(scale.parse_stages((args.out / "fit.log").read_text()),
                    model_bytes=folder_bytes(model))
+    if args.replicate:
+        model = replicate_model(model, args.out / f"{capture.name}-x{args.replicate:g}mp.model",
+                                args.replicate)
     directions = np.array([entry.direction for entry in parse_lp(capture / "dirs.lp")])
     LIGHTS["measured"] = tuple(directions[int(np.argmax(directions[:, 2]))])
     frames = {}
@@ -98,9 +112,135 @@ def main() -> None:
         check(capture, args.out, frames)
     manifest = json.loads((model / "model.json").read_text())
     tiles = manifest["tiling"]["tiles"]
-    report(fit, frames, tiles, manifest["shape"])
-    results.write_text(json.dumps({"fit": fit, "frames": frames, "tiles": tiles}, indent=1,
-                                  default=float) + "\n")
+    report(fit, frames, tiles, manifest["shape"], args.replicate)
+    record = results if not args.replicate else \
+        results.with_name(f"{results.stem}-x{args.replicate:g}mp.json")
+    record.write_text(json.dumps({"fit": fit, "frames": frames, "tiles": tiles,
+                                  "shape": manifest["shape"], "replicated": args.replicate},
+                                 indent=1, default=float) + "\n")
+
+
+def replicated_shape(shape, tiling: dict, megapixels: float) -> tuple[int, int]:
+    """(height, width) of about ``megapixels`` whose tile grid repeats the interior tiles of a
+    model of ``shape``: whole tiles are added along each axis that has interior tiles (3 or
+    more), so the last row and column of tiles are as wide as the model's and every crop has
+    the shape of one of the model's crops."""
+    size, (height, width) = tiling["tile_size"], shape[:2]
+    grows = [math.ceil(v / size) >= 3 for v in (height, width)]
+    if not any(grows):
+        raise SystemExit(f"--replicate needs a model with interior tiles (3 or more along an "
+                         f"axis); this one is {width}x{height} in {size}-px tiles (fit it with "
+                         "--megapixels 6)")
+    factor = (megapixels * 1e6 / (height * width)) ** (1 / sum(grows))
+    return tuple(v + max(0, round(v * (factor - 1) / size)) * size if grow else v
+                 for v, grow in zip((height, width), grows))
+
+
+def source_index(index: int, count: int, source_count: int) -> int:
+    """The model's tile row (or column) that row ``index`` of ``count`` repeats: the first and
+    the last as they are, the interior ones cycling through the model's interior ones."""
+    if index == 0:
+        return 0
+    if index == count - 1:
+        return source_count - 1
+    return 1 + (index - 1) % (source_count - 2)
+
+
+def replicate_model(model: Path, target: Path, megapixels: float) -> Path:
+    """A model of about ``megapixels`` assembled from the tiled ``model`` (no fit): its tile
+    grid is the model's with the interior tiles repeated, every tile's fitted state and every
+    measured image chunk a hard link to the model's (so it takes no disk), the manifest's shape
+    and tile count the larger image's. A frame rendered from it does a frame's work of that
+    size (what each tile reads and synthesises is one of the model's tiles), so its wall time
+    and memory are those of a model fitted on a capture tiled from the model's (as
+    ``analytic-24mp-from1`` is); its pixels are that mosaic."""
+    import shutil
+
+    from relume.tiling import tile_grid
+
+    manifest = json.loads((model / "model.json").read_text())
+    tiling, shape = manifest["tiling"], manifest["shape"]
+    size, halo = tiling["tile_size"], tiling["halo"]
+    height, width = replicated_shape(shape, tiling, megapixels)
+    source_rows, source_cols = (math.ceil(v / size) for v in shape[:2])
+    rows, cols = math.ceil(height / size), math.ceil(width / size)
+    if target.exists():
+        shutil.rmtree(target)
+    store, source_store = target / "data.zarr", model / "data.zarr"
+    store.mkdir(parents=True)
+    shutil.copy(source_store / "zarr.json", store / "zarr.json")
+    shutil.copytree(source_store / "directions", store / "directions")
+    (store / "tiles").mkdir()
+    shutil.copy(source_store / "tiles" / "zarr.json", store / "tiles" / "zarr.json")
+    for tile in tile_grid(height, width, size, halo):
+        row, col = divmod(tile.index, cols)
+        source = source_index(row, rows, source_rows) * source_cols + \
+            source_index(col, cols, source_cols)
+        group = store / "tiles" / f"{tile.index:05d}"
+        shutil.copytree(source_store / "tiles" / f"{source:05d}", group, copy_function=os.link)
+        metadata = group / "zarr.json"
+        facts = json.loads(metadata.read_text())
+        facts["attributes"]["origin"] = list(tile.origin)
+        metadata.unlink()          # a link: write a file of its own
+        metadata.write_text(json.dumps(facts, indent=2))
+    _replicate_images(source_store / "images", store / "images", (height, width),
+                      (source_rows, source_cols), size)
+    manifest["shape"] = [height, width, shape[2]]
+    manifest["tiling"]["tiles"] = rows * cols
+    manifest["input"]["source"] = f"{model} replicated to {width}x{height}"
+    (target / "model.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    return target
+
+
+def _replicate_images(source: Path, target: Path, shape: tuple[int, int],
+                      source_tiles: tuple[int, int], size: int) -> None:
+    """The measured images' zarr array of ``shape`` (rows, columns) whose chunks are hard
+    links to those of ``source`` under the tile of the model that each tile repeats."""
+    metadata = json.loads((source / "zarr.json").read_text())
+    chunk = metadata["chunk_grid"]["configuration"]["chunk_shape"]
+    if size % chunk[1] or size % chunk[2]:
+        _copy_images(source, target, shape, source_tiles, size)
+        return
+    per_tile = (size // chunk[1], size // chunk[2])
+    lights = metadata["shape"][0]
+    metadata["shape"] = [lights, shape[0], shape[1], metadata["shape"][3]]
+    target.mkdir()
+    (target / "zarr.json").write_text(json.dumps(metadata, indent=2))
+    rows, cols = (math.ceil(v / size) for v in shape)
+    chunk_rows, chunk_cols = (math.ceil(v / c) for v, c in zip(shape, chunk[1:3]))
+    for light in range(lights):
+        for r in range(chunk_rows):
+            tile_row, within_row = divmod(r, per_tile[0])
+            r0 = source_index(tile_row, rows, source_tiles[0]) * per_tile[0] + within_row
+            folder = target / "c" / str(light) / str(r)
+            folder.mkdir(parents=True)
+            for c in range(chunk_cols):
+                tile_col, within_col = divmod(c, per_tile[1])
+                c0 = source_index(tile_col, cols, source_tiles[1]) * per_tile[1] + within_col
+                chunk_file = source / "c" / str(light) / str(r0) / str(c0)
+                if chunk_file.is_dir():          # the channel axis: one chunk, "0"
+                    (folder / str(c)).mkdir()
+                    os.link(chunk_file / "0", folder / str(c) / "0")
+
+
+def _copy_images(source: Path, target: Path, shape: tuple[int, int],
+                 source_tiles: tuple[int, int], size: int) -> None:
+    """:func:`_replicate_images` for chunks larger than a tile (a small model): the images
+    copied tile by tile."""
+    import zarr
+
+    from relume.tiling import tile_grid
+
+    images = zarr.open_array(str(source), mode="r")
+    out = zarr.create_array(str(target), shape=(images.shape[0],) + tuple(shape) +
+                            images.shape[3:], dtype=images.dtype, chunks=images.chunks)
+    sources = tile_grid(*images.shape[1:3], size, 0)
+    rows, cols = (math.ceil(v / size) for v in shape)
+    for tile in tile_grid(*shape, size, 0):
+        row, col = divmod(tile.index, cols)
+        index = source_index(row, rows, source_tiles[0]) * source_tiles[1] + \
+            source_index(col, cols, source_tiles[1])
+        out[(slice(None),) + tile.core] = images[(slice(None),) + sources[index].core]
 
 
 def check(capture: Path, out: Path, frames: dict) -> None:
@@ -120,23 +260,32 @@ def check(capture: Path, out: Path, frames: dict) -> None:
             np.abs(frame - linear.render(np.asarray(light) / np.linalg.norm(light))).max())
 
 
-def report(fit: dict, frames: dict, tiles: int, shape) -> None:
-    """The table and the projection to :data:`TARGET_MEGAPIXELS`."""
+def report(fit: dict, frames: dict, tiles: int, shape, replicated: float | None) -> None:
+    """The table, and the projection to :data:`TARGET_MEGAPIXELS` (a model of that size,
+    ``--replicate``, is measured instead)."""
     height, width = shape[:2]
     megapixels = height * width / 1e6
-    print(f"relume fit of {width}x{height} ({megapixels:.2f} MP), 60 lights, {tiles} tiles, "
-          f"2 workers: {fit['wall_seconds']:.0f} s; stages (summed over tiles) "
-          + ", ".join(f"{k} {v:.0f} s" for k, v in fit["stage_seconds"].items())
+    print(f"relume fit, 60 lights, 2 workers: {fit['wall_seconds']:.0f} s; stages (summed over "
+          "tiles) " + ", ".join(f"{k} {v:.0f} s" for k, v in fit["stage_seconds"].items())
           + f"; largest worker {fit['largest_worker_peak_bytes'] / GIB:.2f} GiB, all "
             f"{fit['all_processes_peak_bytes'] / GIB:.2f} GiB; model "
             f"{fit['model_bytes'] / GIB:.2f} GiB")
-    print("| light | wall s | s per tile | peak GiB (all processes) | max abs vs dense+linear |")
-    print("|---|---|---|---|---|")
+    made = f"replicated from the fitted model's tiles to {replicated:g} MP" if replicated \
+        else "the fitted model"
+    print(f"frames of {width}x{height} ({megapixels:.2f} MP, {tiles} tiles; {made}), each a "
+          "fresh 'relume relight MODEL --light L -o frame.exr':")
+    print("| light | wall s | s per tile | largest process GiB | all processes GiB "
+          "| max abs vs dense+linear |")
+    print("|---|---|---|---|---|---|")
     for name, frame in frames.items():
         difference = frame.get("max_abs_vs_dense_linear")
+        largest = max(frame["parent_peak_bytes"], frame["largest_worker_peak_bytes"])
         print(f"| {name} | {frame['wall_seconds']:.1f} | {frame['wall_seconds'] / tiles:.2f} | "
-              f"{frame['all_processes_peak_bytes'] / GIB:.2f} | "
+              f"{largest / GIB:.2f} | {frame['all_processes_peak_bytes'] / GIB:.2f} | "
               f"{'-' if difference is None else f'{difference:.1e}'} |")
+    if megapixels >= 0.9 * TARGET_MEGAPIXELS:
+        print(f"target at {TARGET_MEGAPIXELS:g} MP: <= 15 s and <= 2 GB (measured above)")
+        return
     target_tiles = math.ceil(math.sqrt(TARGET_MEGAPIXELS * 1e6 * 3 / 4) / TARGET_TILE) * \
         math.ceil(math.sqrt(TARGET_MEGAPIXELS * 1e6 * 4 / 3) / TARGET_TILE)
     worst = max(f["wall_seconds"] for f in frames.values())

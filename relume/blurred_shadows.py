@@ -12,7 +12,10 @@ The 10 is the paper's number for its density; see docs/decisions.md, "shadow blu
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from relume.config import DEFAULTS
@@ -55,9 +58,42 @@ def blur_neighbours(directions: np.ndarray, queries: np.ndarray, *,
 
 
 def _mean_of_maps(maps, nearest: np.ndarray) -> np.ndarray:
-    """Mean of the binary shadow maps ``nearest`` (k,) of ``maps``, as (H, W) float32."""
-    lit = maps.lit_all(np.asarray(nearest))
-    return (lit.sum(axis=0, dtype=np.uint16) / np.float32(len(nearest))).astype(np.float32)
+    """Mean of the binary shadow maps ``nearest`` (k,) of ``maps``, as (H, W) float32:
+    counted from their packed bits (:func:`_mean_of_packed`), the same numbers as unpacking
+    them and averaging, without the (k, H, W) unpacked stack."""
+    h, w = maps.image_shape[:2]
+    rows = np.ascontiguousarray(nearest, dtype=np.int64)
+    if len(rows) > 255 or sys.byteorder != "little":    # the byte counters' limits
+        lit = maps.lit_all(rows)
+        return (lit.sum(axis=0, dtype=np.uint16) / np.float32(len(rows))).astype(np.float32)
+    return _mean_of_packed(maps.lit_packed, rows, h * w, _SPREAD_BITS).reshape(h, w)
+
+
+def _spread_bits() -> np.ndarray:
+    """For each byte value, the 8 bytes (as one little-endian uint64) holding its bits in
+    ``np.packbits`` order (the highest bit first): adding them counts 8 pixels at once."""
+    bits = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1)
+    return bits.astype(np.uint8).copy().view("<u8").reshape(256)
+
+
+_SPREAD_BITS = _spread_bits()
+
+
+@njit(cache=True, nogil=True)
+def _mean_of_packed(packed, rows, pixels, spread):  # pragma: no cover - numba
+    """Per pixel the share of the bit-packed maps ``packed[rows]`` (at most 255 of them)
+    that are lit, float32 ``count / len(rows)``: the counts of 8 pixels kept in the bytes of
+    one uint64 and a map's byte added through ``spread``."""
+    counts = np.zeros(packed.shape[1], np.uint64)
+    for row in rows:
+        for byte in range(packed.shape[1]):
+            counts[byte] += spread[packed[row, byte]]
+    per_pixel = counts.view(np.uint8)
+    out = np.empty(pixels, np.float32)
+    total = np.float32(len(rows))
+    for p in range(pixels):
+        out[p] = np.float32(per_pixel[p]) / total
+    return out
 
 
 def blurred_shadows(maps, queries, *, neighbours: int = _SYNTH.shadow_blur_neighbours,

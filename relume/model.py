@@ -752,7 +752,7 @@ def _read_mixer(path: Path, manifest: dict, measured: ReflectanceField, config: 
 
     try:
         group = zarr.open_group(str(path), mode="r")["mixing"]
-        arrays = {name: np.asarray(group[name][...]) for name in group.array_keys()}
+        arrays = {name: np.asarray(array[...]) for name, array in group.arrays()}
         predictors = list(facts["predictors"])
         weights = {k: arrays[f"weight_{k}"] for k in predictors}
         errors = {k: arrays[f"error_{k}"] for k in predictors}
@@ -893,8 +893,8 @@ def read_state(path: Path, manifest: dict, images=None, lazy: bool = False):
     stacks = ("images", "diffuse") if lazy else ()
     try:
         root = zarr.open_group(str(path), mode="r")
-        arrays = {name: StoredImages(root[name]) if name in stacks else
-                  np.asarray(root[name][...]) for name in root.array_keys()}
+        arrays = {name: StoredImages(array) if name in stacks else np.asarray(array[...])
+                  for name, array in root.arrays()}      # (each array's metadata read once)
     except Exception as error:  # zarr raises many kinds for a missing or broken store
         raise ModelError(f"{path}: cannot read the model's arrays ({type(error).__name__}: "
                          f"{error}); refit the model with 'relume fit'") from None

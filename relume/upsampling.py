@@ -89,13 +89,20 @@ class SparseLayers:
         _, w, c = self.shape
         window_rows, window_cols = rows.stop - rows.start, cols.stop - cols.start
         out = SparseLayers((window_rows, window_cols, c))
-        for index, values in zip(self.indices, self.values):
-            row, col = np.divmod(index, w)
-            inside = (row >= rows.start) & (row < rows.stop) & (col >= cols.start) & \
-                (col < cols.stop)
-            out.indices.append(((row[inside] - rows.start) * window_cols
-                                + (col[inside] - cols.start)).astype(np.int32))
-            out.values.append(values[inside])
+        if not self.indices:
+            return out
+        # all layers in one pass (most are small: a loop over them is numpy's call overhead)
+        index = np.concatenate(self.indices)
+        row, col = np.divmod(index, w)
+        inside = (row >= rows.start) & (row < rows.stop) & (col >= cols.start) & \
+            (col < cols.stop)
+        kept = ((row[inside] - rows.start) * window_cols + (col[inside] - cols.start)
+                ).astype(np.int32)
+        values = np.concatenate(self.values).reshape(-1, c)[inside]
+        kept_before = np.concatenate([[0], np.cumsum(inside)])   # per pixel of ``index``
+        bounds = kept_before[np.cumsum([0] + [len(i) for i in self.indices])]
+        out.indices = [kept[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+        out.values = [values[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
         return out
 
 
@@ -172,14 +179,26 @@ class UpsampledMaps:
         packed = self.lit_packed if indices is None else self.lit_packed[np.asarray(indices)]
         return unpack_shadow_maps(packed, (len(packed), h, w))
 
+    def _packed_window(self, rows: slice, cols: slice) -> np.ndarray:
+        """:attr:`lit_packed` of the pixels ``[rows, cols]``: its bytes sliced when every row
+        and the window's columns start and end on a byte (a tile's core in its crop: 64-px
+        halos), else the maps unpacked, cut and packed again, 32 at a time."""
+        h, w = self.image_shape[:2]
+        if w % 8 == 0 and cols.start % 8 == 0 and cols.stop % 8 == 0:
+            rows_of_bytes = self.lit_packed.reshape(len(self.lit_packed), h, w // 8)
+            return np.ascontiguousarray(
+                rows_of_bytes[:, rows, cols.start // 8:cols.stop // 8]).reshape(
+                len(self.lit_packed), -1)
+        count, step = len(self.lit_packed), 32
+        return np.concatenate(
+            [pack_shadow_maps(self.lit_all(np.arange(first, min(first + step, count)))
+                              [:, rows, cols])[0] for first in range(0, count, step)])
+
     def window(self, rows: slice, cols: slice) -> "UpsampledMaps":
         """The maps of the pixels ``[rows, cols]`` alone (slices with explicit bounds): the
         same directions, triangles and reports, every per-pixel map cut to the window."""
         size = (rows.stop - rows.start, cols.stop - cols.start)
-        count, step = len(self.lit_packed), 32       # maps unpacked at a time
-        packed = np.concatenate(
-            [pack_shadow_maps(self.lit_all(np.arange(first, min(first + step, count)))
-                              [:, rows, cols])[0] for first in range(0, count, step)])
+        packed = self._packed_window(rows, cols)
         cut = [None if trust is None else np.ascontiguousarray(trust[rows, cols])
                for trust in (self.flow_trust, self.shadow_trust)]
         return UpsampledMaps(self.directions, self.level, self.parents, packed,

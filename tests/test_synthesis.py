@@ -12,6 +12,7 @@ from relume.blurred_shadows import (MeasuredBlurredShadows, blur_neighbours, blu
                                     blurred_shadows, measured_blurred_shadows)
 from relume.priors import regularise
 from relume.reconstruction import reconstruct
+from relume.segmentation import pack_shadow_maps
 from relume.synthesis import synthesise
 from relume.synthetic import default_scene, dome_directions, render
 
@@ -173,6 +174,7 @@ class _Maps:
     def __init__(self, directions, lit, n_measured):
         self.directions = directions
         self._lit = lit
+        self.lit_packed = pack_shadow_maps(lit)[0]
         self.image_shape = lit.shape[1:] + (3,)
         self.level = np.where(np.arange(len(directions)) < n_measured, 0, 1)
         self.n_measured = n_measured
@@ -193,6 +195,11 @@ def test_blurred_shadow_is_mean_of_nearest_maps():
     assert near.shape == (2, 10) and near[0, 0] == 3 and near[1, 0] == 40
     expected = lit[near[1]].mean(axis=0)
     np.testing.assert_allclose(blurred_shadow(maps, 40), expected, atol=1e-6)
+    # counted from the packed bits: exactly the float32 mean of the unpacked maps
+    exact = (lit[near[1]].sum(axis=0, dtype=np.uint16) / np.float32(10)).astype(np.float32)
+    np.testing.assert_array_equal(blurred_shadow(maps, 40), exact)
+    many = blurred_shadows(maps, np.array([40]), neighbours=60)[0]   # all 60: under 256
+    np.testing.assert_array_equal(many, (lit.sum(axis=0) / np.float32(60)).astype(np.float32))
     np.testing.assert_allclose(blurred_shadow(maps, d[40]), expected, atol=1e-6)
     both = blurred_shadows(maps, np.array([3, 40]))
     np.testing.assert_allclose(both[1], expected, atol=1e-6)

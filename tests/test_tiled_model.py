@@ -149,6 +149,30 @@ def test_tiles_on_worker_processes_give_the_same_image(model_folder, monkeypatch
         np.testing.assert_array_equal(model.render(np.stack([QUERY, QUERY]))[1], serial)
 
 
+def test_the_benchmarks_replicated_model_renders_the_repeated_tiles(model_folder,
+                                                                    tmp_path) -> None:
+    """``benchmarks/tiled_model.py --replicate`` times frames of a large model assembled from
+    a small one: every tile of it must render what the tile it repeats renders."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from tiled_model import replicate_model
+
+    source = load_model(model_folder)
+    frame = source.render(QUERY)
+    same = load_model(replicate_model(model_folder, tmp_path / "same.model", 256 * 64 / 1e6))
+    np.testing.assert_array_equal(same.render(QUERY), frame)
+    wider = load_model(replicate_model(model_folder, tmp_path / "wider.model", 448 * 64 / 1e6))
+    assert wider.shape == (64, 448, 3) and len(wider.tiles) == 7
+    repeated = wider.render(QUERY)
+    for tile, source_tile in zip(wider.tiles, [0, 1, 2, 1, 2, 1, 3]):
+        np.testing.assert_array_equal(repeated[wider.tiles[tile.index].core],
+                                      frame[source.tiles[source_tile].core])
+    assert (model_folder / "data.zarr" / "images" / "zarr.json").stat().st_nlink == 1
+    diffuse = model_folder / "data.zarr" / "tiles" / "00001" / "diffuse" / "c"
+    chunk = next(path for path in diffuse.rglob("*") if path.is_file())
+    assert chunk.stat().st_nlink > 1     # linked, not copied
+
 def test_a_sweep_in_blocks_reads_each_tile_once_per_block(model_folder, tile_reads,
                                                          monkeypatch) -> None:
     from relume.sweep import circle_directions, render_sweep

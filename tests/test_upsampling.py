@@ -27,16 +27,18 @@ def test_a_window_of_the_layers_and_maps_is_their_pixels_there(scene_maps) -> No
     _, directions, truth = scene_maps
     maps = upsample_maps(directions, truth.lit, truth.specular, levels=1)
     maps.shadow_trust = np.random.default_rng(2).random(maps.image_shape[:2]).astype(np.float32)
-    rows, cols = slice(5, 40), slice(17, 58)
-    part = maps.window(rows, cols)
-    assert part.image_shape == (35, 41, 3) and part.flow_trust is None
-    np.testing.assert_array_equal(part.lit_all(), maps.lit_all()[:, rows, cols])
-    np.testing.assert_array_equal(part.shadow_trust, maps.shadow_trust[rows, cols])
-    assert len(part.highlight) == len(maps.highlight) == len(maps.directions)
-    for k in range(len(maps.directions)):
-        np.testing.assert_array_equal(part.highlight[k], maps.highlight[k][rows, cols])
-    assert sum(len(i) for i in part.highlight.indices) > 0        # highlights inside it
-    np.testing.assert_array_equal(part.triangle, maps.triangle)
+    # any window, and one on whole bytes of the packed maps (a tile's core: sliced as bytes)
+    for rows, cols in ((slice(5, 40), slice(17, 58)), (slice(3, 45), slice(8, 56))):
+        part = maps.window(rows, cols)
+        assert part.image_shape == (rows.stop - rows.start, cols.stop - cols.start, 3)
+        assert part.flow_trust is None
+        np.testing.assert_array_equal(part.lit_all(), maps.lit_all()[:, rows, cols])
+        np.testing.assert_array_equal(part.shadow_trust, maps.shadow_trust[rows, cols])
+        assert len(part.highlight) == len(maps.highlight) == len(maps.directions)
+        for k in range(len(maps.directions)):
+            np.testing.assert_array_equal(part.highlight[k], maps.highlight[k][rows, cols])
+        assert sum(len(i) for i in part.highlight.indices) > 0        # highlights inside it
+        np.testing.assert_array_equal(part.triangle, maps.triangle)
 
 
 def test_the_dense_highlight_layers_can_be_released_once_the_maps_hold_them() -> None:
