@@ -22,8 +22,11 @@ From the frames' wall time per tile it projects the point-light frame of a 24 MP
 (:func:`replicate_model`: hard links, no fit, no disk), each tile of which does the work of
 one of the fitted tiles.
 
+``--profile LIGHT`` renders one frame in this process instead, and prints where a tile's time
+goes (:func:`profile_frame`).
+
     python benchmarks/tiled_model.py [--check] [--megapixels 6] [--frames-only]
-                                     [--replicate 24] [--out out/tiled_model]
+                                     [--replicate 24] [--profile low] [--out out/tiled_model]
 """
 
 from __future__ import annotations
@@ -75,6 +78,10 @@ def main() -> None:
                         help="time the frames on a model of about MP megapixels assembled "
                              "from the fitted one by repeating its interior tiles "
                              "(replicate_model; needs --megapixels 6)")
+    parser.add_argument("--profile", choices=sorted(LIGHTS), metavar="LIGHT",
+                        help="instead of timing frames, render LIGHT (measured, synthesised "
+                             "or low) tile by tile in this process on one thread, as a worker "
+                             "does, and print where a tile's time goes (profile_frame)")
     parser.add_argument("--frames-only", action="store_true",
                         help="time the frames of the model an earlier run fitted under --out "
                              "(its fit figures are reprinted from that run's JSON)")
@@ -102,6 +109,9 @@ def main() -> None:
                                 args.replicate)
     directions = np.array([entry.direction for entry in parse_lp(capture / "dirs.lp")])
     LIGHTS["measured"] = tuple(directions[int(np.argmax(directions[:, 2]))])
+    if args.profile:
+        profile_frame(model, np.asarray(LIGHTS[args.profile]))
+        return
     frames = {}
     for name, light in LIGHTS.items():
         text = ",".join(f"{v:.6f}" for v in light)
@@ -118,6 +128,68 @@ def main() -> None:
     record.write_text(json.dumps({"fit": fit, "frames": frames, "tiles": tiles,
                                   "shape": manifest["shape"], "replicated": args.replicate},
                                  indent=1, default=float) + "\n")
+
+
+def profile_frame(folder: Path, light: np.ndarray) -> None:
+    """Render ``light`` from the tiled model ``folder`` tile by tile in this process, as a
+    worker of ``relume relight`` does (each tile's state read and cut to its core, then
+    rendered), with numba on one thread (a worker of two on two cores), under cProfile; print
+    per tile the seconds of reading the state, of the SH fit's kernel, of reading the images
+    (``D`` and the measured ones) and of the rest, and the SH fits (pixels x hypotheses)."""
+    import cProfile
+    import pstats
+
+    import numba
+
+    from relume import reconstruction
+    from relume.executor import SerialExecutor
+    from relume.model import load_model
+    from relume.tiled_model import core_model, read_tile_model
+
+    numba.set_num_threads(1)
+    model = load_model(folder)
+    direction = light / np.linalg.norm(light)
+    fits = []
+    fit = reconstruction.sh_extrapolate
+
+    def counted_fit(direction, pixels, *args, **kwargs):
+        fits.append(len(pixels))
+        return fit(direction, pixels, *args, **kwargs)
+
+    reconstruction.sh_extrapolate = counted_fit
+    warm = model.tiles[0]       # numba's cache and the imports, outside the profile
+    core_model(read_tile_model(folder, warm, model.config, SerialExecutor(), model.manifest),
+               warm, True)[0].render(direction)
+    fits.clear()
+    profile = cProfile.Profile()
+    state = 0.0
+    start = time.perf_counter()
+    for tile in model.tiles:
+        profile.enable()
+        begin = time.perf_counter()
+        tile_model = core_model(read_tile_model(folder, tile, model.config, SerialExecutor(),
+                                                model.manifest), tile, True)[0]
+        state += time.perf_counter() - begin
+        tile_model.render(direction)
+        profile.disable()
+    total = time.perf_counter() - start
+    reconstruction.sh_extrapolate = fit
+    stats = pstats.Stats(profile).stats
+    kernel = sum(v[2] for k, v in stats.items() if k[2].startswith("_sh_fit_kernel"))
+    reads = sum(v[3] for k, v in stats.items() if k[2] == "_image" and "field.py" in k[0])
+    tiles = len(model.tiles)
+    print(f"light {tuple(round(float(v), 3) for v in direction)}, {tiles} tiles of {folder.name}, one "
+          f"thread: {total:.1f} s ({total / tiles:.3f} s a tile; under cProfile)")
+    print("| per tile | reading the state | SH fit kernel | reading images | rest | SH fits "
+          "| us per fit |")
+    print("|---|---|---|---|---|---|---|")
+    rest = total - state - kernel - reads
+    count = sum(fits)
+    print(f"| s | {state / tiles:.3f} | {kernel / tiles:.3f} | {reads / tiles:.3f} | "
+          f"{rest / tiles:.3f} | {count / tiles:,.0f} | "
+          f"{kernel / max(count, 1) * 1e6:.2f} |")
+    print(f"share | {state / total:.0%} | {kernel / total:.0%} | {reads / total:.0%} | "
+          f"{rest / total:.0%} | |")
 
 
 def replicated_shape(shape, tiling: dict, megapixels: float) -> tuple[int, int]:

@@ -83,14 +83,16 @@ The Dask executor
 Every backend gives the same bytes, so the scheduler, like the rest of ``execution``, is not
 part of a result's hash.
 
-What remains for the tiled stages (issue 14): items become ``(tile, index)`` pairs and a
-task receives its tile's slice of the inputs; stages should chain as futures (the maps of
-level 1 feeding level 2, a tile's segmentation feeding its synthesis) instead of each map
-gathering its results into the parent, so that a tiles x stages graph runs without the
-parent holding the whole field; inputs that stay the same across stages (the field, its
-segmentation) should be scattered once per run (``hash=True``) rather than once per map;
-and a killed run should resume with only the unfinished tiles recomputed (the work folder's
-per-stage results, kept per tile).
+The tiled stages (issue 14, :mod:`relume.tiling`) use this interface as it is: the whole
+image's context first, then one task per tile that runs the tile's stages in sequence
+(segmentation, maps, synthesis; or its fit, for a model) on its crop, reading that crop of
+the capture itself (from its zarr store) and writing its core into the output store and a
+result record into the work folder; a killed run resumes with the tiles that have no record.
+One task per tile, not a tiles x stages graph: a tile's intermediate state (its segmentation
+and dense maps, most of the 1.8 GiB a 512-px tile holds) stays in the worker that made it
+instead of travelling between tasks, and tiles do not depend on each other, so such a graph
+would have no edges between them to schedule by; the price is that a tile killed midway
+starts again from its segmentation.
 """
 
 from __future__ import annotations
