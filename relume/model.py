@@ -689,8 +689,8 @@ def write_state(model: SuperresModel, root, images: bool = True, side: int = TIL
     lit = root.create_array("lit", shape=(model.k, h, width), dtype="uint8",
                             chunks=(min(LIT_MAPS_PER_CHUNK, model.k), min(side, h),
                                     min(max(side // 8, 1), width)))
-    for start in range(0, model.k, 256):
-        block = maps.lit_all(np.arange(start, min(start + 256, model.k)))
+    for start in range(0, model.k, LIT_MAPS_PER_CHUNK):   # a chunk's maps unpacked at a time
+        block = maps.lit_all(np.arange(start, min(start + LIT_MAPS_PER_CHUNK, model.k)))
         lit[start:start + len(block)] = np.packbits(block, axis=2)
     layers = maps.highlight
     offsets = np.cumsum([0] + [len(i) for i in layers.indices]).astype(np.int64)

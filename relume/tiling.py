@@ -112,11 +112,14 @@ def tile_grid(height: int, width: int, tile_size: int, halo: int) -> list[Tile]:
 # ---------------------------------------------------------------------------------------------
 
 #: float32 copies of a tile's light stack one tile holds at its peak (``R``, ``D``, ``H``
-#: and the trust maps' leave-one-out reconstructions, not all at once). Calibrated with
-#: ``benchmarks/scale.py`` row ``analytic-1mp-w2`` (60 lights, 512-px tiles, levels 1, no
-#: priors): largest worker 1.51 GiB, about 3 stacks besides the maps and the base; 3.5 leaves
-#: a margin for the peaks the 0.2-s polling misses.
-STACKS_PER_TILE = 3.5
+#: and the trust maps' leave-one-out reconstructions, not all at once). Calibrated on interior
+#: tiles (a 640-px crop in a 768-px shadow window; 60 lights, 512-px tiles, levels 1, no
+#: priors): the largest worker held 1.83 GiB in ``benchmarks/scale.py --rows analytic-24mp-w2
+#: --first-tiles 24`` and 2.00 GiB in the ``relume fit`` of ``benchmarks/tiled_model.py
+#: --megapixels 6``, about 4.2 stacks besides the maps and the base; 4.5 leaves a margin for
+#: the peaks the 0.2-s polling misses. (3.5, calibrated on the 1 MP rows, whose tiles all lie
+#: on the image's edge, estimated 1.80 GiB.)
+STACKS_PER_TILE = 4.5
 
 #: A worker process's own memory: Python, numpy, numba, OpenCV and the compiled kernels.
 WORKER_BASE_BYTES = 400 * 2 ** 20
