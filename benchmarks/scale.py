@@ -84,6 +84,8 @@ RENDER_LIGHTS_AT_ONCE = 6
 COMPARED_TILE_SIZE = 256               # a multiple of 64 (tiling.tile_size); 1 MP -> 5 x 4 tiles
 BORDER_BAND = 16                       # px: 8 on each side of a tile border
 POLL_SECONDS = 0.2
+#: Polls between two samples of PSS (:class:`MemoryPeaks`).
+PSS_EVERY = 10
 #: Seconds an interrupted run (``--first-tiles``) gets to stop before it is killed: a worker
 #: in a numba kernel sees the interrupt only when the kernel returns.
 STOP_GRACE_SECONDS = 60.0
@@ -296,7 +298,13 @@ class MemoryPeaks:
     RSS counts the pages a forked worker shares with its parent in both, so the sum of RSS
     overstates what the processes hold together (on the 24 MP run by about 0.6 GB: parent 0.53,
     workers 1.94 and 1.62 GB of RSS, but 0.32, 1.72 and 1.41 GB of PSS); PSS (proportional set
-    size, Linux's ``smaps_rollup``) splits each shared page among its sharers, so it adds up."""
+    size, Linux's ``smaps_rollup``) splits each shared page among its sharers, so it adds up.
+
+    RSS is read at every sample; PSS only every :data:`PSS_EVERY` samples (and on the first),
+    because the kernel walks a process's page tables to count it: about 40 ms for a worker
+    of 1.5 GB, so reading it at every 0.2-s poll of 5 processes took 14 % of a core from the
+    run being measured (session 12, the 6 MP cluster row). A PSS peak between two of its
+    samples is missed; the RSS peaks are not."""
 
     def __init__(self, pid: int, extra_pids: list[int]) -> None:
         import psutil
@@ -310,8 +318,11 @@ class MemoryPeaks:
         self.samples = 0
 
     @staticmethod
-    def _sizes(process) -> tuple[int, int]:
-        """RSS and PSS of ``process`` (PSS as RSS where the system has no ``smaps``)."""
+    def _sizes(process, pss: bool) -> tuple[int, int | None]:
+        """RSS and, when ``pss``, PSS of ``process`` (PSS as RSS where the system has no
+        ``smaps``)."""
+        if not pss:
+            return process.memory_info().rss, None
         try:
             full = process.memory_full_info()
             return full.rss, getattr(full, "pss", full.rss)
@@ -320,27 +331,30 @@ class MemoryPeaks:
             return rss, rss
 
     def sample(self) -> None:
-        """Read every process's RSS and PSS once."""
+        """Read every process's RSS once (and PSS on every :data:`PSS_EVERY`-th call)."""
         import psutil
 
+        with_pss = self.samples % PSS_EVERY == 0
         try:
-            parent, parent_pss = self._sizes(self.root)
+            parent, parent_pss = self._sizes(self.root, with_pss)
             children = self.root.children(recursive=True)
         except psutil.Error:
             return
         total, total_pss = parent, parent_pss
         for process in children + self.extra:
             try:
-                rss, pss = self._sizes(process)
+                rss, pss = self._sizes(process, with_pss)
             except psutil.Error:
                 continue
             self.workers[process.pid] = max(self.workers.get(process.pid, 0), rss)
-            self.workers_pss[process.pid] = max(self.workers_pss.get(process.pid, 0), pss)
             total += rss
-            total_pss += pss
+            if with_pss:
+                self.workers_pss[process.pid] = max(self.workers_pss.get(process.pid, 0), pss)
+                total_pss += pss
         self.parent = max(self.parent, parent)
         self.total = max(self.total, total)
-        self.total_pss = max(self.total_pss, total_pss)
+        if with_pss:
+            self.total_pss = max(self.total_pss, total_pss)
         self.samples += 1
 
     def facts(self) -> dict:

@@ -178,8 +178,9 @@ def profile_frame(folder: Path, light: np.ndarray) -> None:
     kernel = sum(v[2] for k, v in stats.items() if k[2].startswith("_sh_fit_kernel"))
     reads = sum(v[3] for k, v in stats.items() if k[2] == "_image" and "field.py" in k[0])
     tiles = len(model.tiles)
-    print(f"light {tuple(round(float(v), 3) for v in direction)}, {tiles} tiles of {folder.name}, one "
-          f"thread: {total:.1f} s ({total / tiles:.3f} s a tile; under cProfile)")
+    shown = tuple(round(float(v), 3) for v in direction)
+    print(f"light {shown}, {tiles} tiles of {folder.name}, one thread: {total:.1f} s "
+          f"({total / tiles:.3f} s a tile; under cProfile)")
     print("| per tile | reading the state | SH fit kernel | reading images | rest | SH fits "
           "| us per fit |")
     print("|---|---|---|---|---|---|---|")
