@@ -831,8 +831,8 @@ def _stage_cell(result: dict, stage: str) -> str:
 def table_lines(results: dict) -> list[str]:
     """The markdown table of every row (``-`` where a row or a value is missing)."""
     header = ["row", "MP", "lights", "run", "context s/MP·light", "seg s/MP·light",
-              "maps s/MP·edge", "synth s/MP·img", "total s", "parent GB", "largest worker GB",
-              "all GB", "all GB (PSS)", "output GB", "PSNR whole min/mean", "PSNR band min/mean", "commit"]
+              "maps s/MP·edge", "synth s/MP·img", "total s", "parent GiB", "largest worker GiB",
+              "all GiB", "all GiB (PSS)", "output GiB", "PSNR whole min/mean", "PSNR band min/mean", "commit"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, row in ROWS.items():
         result = results.get(name)
