@@ -370,12 +370,19 @@ def write_image(path: str | Path, image: np.ndarray, encoding: str = "srgb",
                                fix="use .exr, .png, .jpg or .tif")
 
 
+#: zlib level of the 16-bit PNGs written. The low bits of 16-bit codes are noise to zlib: a
+#: 24 MP frame from a model took 7.9 s to write at level 6 (27.8 MB) and 4.9 s at level 1
+#: (31.2 MB), the sRGB encoding about 2 s of either, against 1.0 s for its EXR; the zlib
+#: step alone of a 6 MP frame, 1.85 s against 0.79 s.
+PNG_COMPRESSION = 1
+
+
 def _write_with_opencv(tmp: Path, image: np.ndarray, encoding: str, suffix: str,
                        jpeg_quality: int) -> None:
     encoded = encode(image, encoding)
     if suffix == ".png":
         codes = np.round(encoded * 65535.0).astype(np.uint16)
-        params = [cv2.IMWRITE_PNG_COMPRESSION, 6]
+        params = [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]
     else:
         codes = np.round(encoded * 255.0).astype(np.uint8)
         params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
