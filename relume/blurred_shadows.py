@@ -72,8 +72,8 @@ def _mean_of_maps(maps, nearest: np.ndarray) -> np.ndarray:
 def _spread_bits() -> np.ndarray:
     """For each byte value, the 8 bytes (as one little-endian uint64) holding its bits in
     ``np.packbits`` order (the highest bit first): adding them counts 8 pixels at once."""
-    bits = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1)
-    return bits.astype(np.uint8).copy().view("<u8").reshape(256)
+    bits = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1)   # (256, 8)
+    return np.ascontiguousarray(bits).view("<u8").reshape(256)
 
 
 _SPREAD_BITS = _spread_bits()

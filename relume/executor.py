@@ -89,7 +89,7 @@ image's context first, then one task per tile that runs the tile's stages in seq
 the capture itself (from its zarr store) and writing its core into the output store and a
 result record into the work folder; a killed run resumes with the tiles that have no record.
 One task per tile, not a tiles x stages graph: a tile's intermediate state (its segmentation
-and dense maps, most of the 1.8 GiB a 512-px tile holds) stays in the worker that made it
+and dense maps, most of the 1.8-2.0 GiB a 512-px tile holds) stays in the worker that made it
 instead of travelling between tasks, and tiles do not depend on each other, so such a graph
 would have no edges between them to schedule by; the price is that a tile killed midway
 starts again from its segmentation.
