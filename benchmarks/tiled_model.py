@@ -25,8 +25,14 @@ one of the fitted tiles.
 ``--profile LIGHT`` renders one frame in this process instead, and prints where a tile's time
 goes (:func:`profile_frame`).
 
+``--export openlime,ptm,rti`` times, instead of the frames, ``relume export MODEL --to F``
+(the export's defaults: resolution 16, 18 planes, normals) in a fresh process for each
+format: a tiled model is exported a tile at a time (:mod:`relume.export.tiles`), and its wall
+time, peak memory and output size are printed (:func:`report_exports`).
+
     python benchmarks/tiled_model.py [--check] [--megapixels 6] [--frames-only]
                                      [--replicate 24] [--profile low] [--out out/tiled_model]
+                                     [--export openlime,ptm,rti]
 """
 
 from __future__ import annotations
@@ -82,6 +88,9 @@ def main() -> None:
                         help="instead of timing frames, render LIGHT (measured, synthesised "
                              "or low) tile by tile in this process on one thread, as a worker "
                              "does, and print where a tile's time goes (profile_frame)")
+    parser.add_argument("--export", metavar="FORMATS",
+                        help="instead of timing frames, time 'relume export MODEL --to F' for "
+                             "each comma-separated format F (openlime, ptm, rti)")
     parser.add_argument("--frames-only", action="store_true",
                         help="time the frames of the model an earlier run fitted under --out "
                              "(its fit figures are reprinted from that run's JSON)")
@@ -111,6 +120,12 @@ def main() -> None:
     LIGHTS["measured"] = tuple(directions[int(np.argmax(directions[:, 2]))])
     if args.profile:
         profile_frame(model, np.asarray(LIGHTS[args.profile]))
+        return
+    if args.export:
+        exports = {to: measure_export(model, to, args.out) for to in args.export.split(",")}
+        report_exports(exports, json.loads((model / "model.json").read_text()))
+        (args.out / f"{model.stem}-exports.json").write_text(
+            json.dumps(exports, indent=1, default=float) + "\n")
         return
     frames = {}
     for name, light in LIGHTS.items():
@@ -331,6 +346,38 @@ def check(capture: Path, out: Path, frames: dict) -> None:
         frame = read_image(out / f"{name}.exr")[0]
         frames[name]["max_abs_vs_dense_linear"] = float(
             np.abs(frame - linear.render(np.asarray(light) / np.linalg.norm(light))).max())
+
+
+def measure_export(model: Path, to: str, out: Path) -> dict:
+    """``relume export MODEL --to TO`` in a fresh process: :func:`measured`, the output's
+    size and the seconds the CLI prints."""
+    import re
+
+    target = out / ("export-openlime" if to == "openlime" else f"export.{to}")
+    log = out / f"export-{to}.log"
+    result = measured(cli_command("export", model, "--to", to, "-o", target, "--overwrite"), log)
+    result["output_bytes"] = folder_bytes(target) if target.is_dir() else target.stat().st_size
+    found = re.search(r"sampled (\d+) directions in ([\d.]+) s, fitted and wrote in ([\d.]+) s",
+                      log.read_text())
+    if found:
+        result.update(directions=int(found[1]), sampling_seconds=float(found[2]),
+                      writing_seconds=float(found[3]))
+    return result
+
+
+def report_exports(exports: dict, manifest: dict) -> None:
+    """The table of :func:`measure_export`'s results."""
+    height, width = manifest["shape"][:2]
+    print(f"relume export of the {width}x{height} model ({height * width / 1e6:.2f} MP, "
+          f"{manifest['tiling']['tiles']} tiles), a fresh process each, the export's defaults:")
+    print("| to | wall s | sampling and fit s | writing s | largest process GiB "
+          "| all processes GiB | output MB |")
+    print("|---|---|---|---|---|---|---|")
+    for to, run in exports.items():
+        largest = max(run["parent_peak_bytes"], run["largest_worker_peak_bytes"])
+        print(f"| {to} | {run['wall_seconds']:.0f} | {run.get('sampling_seconds', 0):.0f} | "
+              f"{run.get('writing_seconds', 0):.1f} | {largest / GIB:.2f} | "
+              f"{run['all_processes_peak_bytes'] / GIB:.2f} | {run['output_bytes'] / 1e6:.1f} |")
 
 
 def report(fit: dict, frames: dict, tiles: int, shape, replicated: float | None) -> None:

@@ -104,6 +104,20 @@ class ReflectanceField:
         return self.subset(train), self.subset(test)
 
 
+def window_length(part: slice) -> int:
+    """Pixels along one axis that a window's slice keeps (explicit start and stop; a step of
+    1 or more, so a window may take every s-th pixel)."""
+    return len(range(part.start, part.stop, part.step or 1))
+
+
+def window_within(outer: slice, inner: slice) -> slice:
+    """The slice of the whole axis that ``inner`` (counted in ``outer``'s pixels) picks out of
+    the window ``outer``: a window of a window."""
+    step = outer.step or 1
+    return slice(outer.start + inner.start * step, outer.start + inner.stop * step,
+                 step * (inner.step or 1))
+
+
 class StoredImages:
     """An (n, h, w, C) float32 stack of images left in a zarr array (optionally a ``crop`` of
     it), read one image at a time on first use and then kept: a render reads only the lights
@@ -114,8 +128,7 @@ class StoredImages:
         self.array = array
         self.crop = crop or (slice(0, array.shape[1]), slice(0, array.shape[2]))
         rows, cols = self.crop
-        self.shape = (array.shape[0], rows.stop - rows.start, cols.stop - cols.start,
-                      array.shape[3])
+        self.shape = (array.shape[0], window_length(rows), window_length(cols), array.shape[3])
         self.ndim, self.dtype = 4, np.dtype(np.float32)
         self._read: dict[int, np.ndarray] = {}
 
@@ -142,11 +155,10 @@ class StoredImages:
 
     def window(self, rows: slice, cols: slice) -> "StoredImages":
         """The stack of the pixels ``[rows, cols]`` of these images (slices with explicit
-        bounds, relative to this stack), still read as needed; the images read so far are
-        kept, cut to the window."""
-        top, left = self.crop[0].start, self.crop[1].start
-        out = StoredImages(self.array, (slice(top + rows.start, top + rows.stop),
-                                        slice(left + cols.start, left + cols.stop)))
+        bounds, relative to this stack, steps allowed), still read as needed; the images read
+        so far are kept, cut to the window."""
+        out = StoredImages(self.array, (window_within(self.crop[0], rows),
+                                        window_within(self.crop[1], cols)))
         out._read = {light: image[rows, cols] for light, image in self._read.items()}
         return out
 

@@ -274,8 +274,10 @@ class SuperresModel(RelightingModel):
     def window(self, rows: slice, cols: slice) -> "SuperresModel":
         """The model of the pixels ``[rows, cols]`` alone (slices with explicit bounds): it
         synthesises and renders there the same numbers as this model, in the time of the
-        window's pixels -- a spatial tile's core without its halo (:mod:`relume.tiling`).
-        Needs a :attr:`pixelwise` model; its cache starts empty."""
+        window's pixels -- a spatial tile's core without its halo (:mod:`relume.tiling`), or
+        with steps every s-th pixel (the pixels an export's PCA is computed from,
+        :mod:`relume.export.tiles`; its ``origin`` is then its first pixel's). Needs a
+        :attr:`pixelwise` model; its cache starts empty."""
         self._fitted()
         if not self.pixelwise:
             raise ModelError("a window of a superres model needs one that synthesises every "

@@ -304,8 +304,8 @@ class TiledSuperresModel(RelightingModel):
         channels; ``function`` returns the same leading axes over the tile's crop).
 
         This is how a caller needing many directions renders tile-major: each tile's state is
-        read, and its dense images synthesised, once for all of them (the export's node
-        values, :func:`relume.export.sampling.node_values`), instead of once per call of
+        read, and its dense images synthesised, once for all of them (the normals of an
+        export, :func:`relume.normals.unit_normals`), instead of once per call of
         :meth:`render`. ``function`` must be picklable (a module-level function, a
         :func:`functools.partial` of one, or a :class:`TileCall`) and must treat every
         pixel independently of the others, so that the stitched cores are what one model of
@@ -313,29 +313,41 @@ class TiledSuperresModel(RelightingModel):
         the other pixels of the model it is given at all (a render, the export's samples), so
         a tile model that synthesises each pixel from its own state
         (:attr:`relume.model.SuperresModel.pixelwise`) is cut to its core first
-        (:func:`core_model`) and no halo is synthesised. A model of more tiles than
-        ``execution.cache_tiles`` runs them on the executor; ``progress`` counts the tiles (a
-        bar on a terminal, else log lines naming the stage ``desc``)."""
+        (:func:`core_model`) and no halo is synthesised. ``progress`` and ``desc``: as in
+        :meth:`iter_tiles`."""
+        out = np.zeros(shape, np.float32)
+        spatial = (slice(None),) * (len(shape) - 3)
+        for tile, core in self.iter_tiles(CoreOf(function), progress, desc, pixelwise):
+            out[spatial + tile.core] = core
+        return out
+
+    def iter_tiles(self, function, progress: bool = False, desc: str = "tiles",
+                   pixelwise: bool = False):
+        """Yield ``(tile, function(tile_model, tile, window))`` for every tile, in the grid's
+        order, one tile's result at a time: ``window`` is where the tile's core lies in the
+        tile model's pixels (:func:`core_model`; the whole model when ``pixelwise`` cut it
+        to its core). The caller keeps what it needs of each result, so that nothing the size
+        of the whole image has to be held (the streamed exports,
+        :mod:`relume.export.tiles`). ``function`` must be picklable, as for
+        :meth:`map_tiles`. A model of more tiles than ``execution.cache_tiles`` runs them on
+        the executor; ``progress`` counts the tiles (a bar on a terminal, else log lines
+        naming the stage ``desc``)."""
         from relume.executor import counted
         from relume.progress import progress as progress_of
 
-        out = np.zeros(shape, np.float32)
-        spatial = (slice(None),) * (len(shape) - 3)
         bar = progress_of(total=len(self.tiles), desc=desc, unit="tile", enabled=progress)
         with bar:
             if len(self.tiles) <= self.tiles_cached():
                 for tile in self.tiles:
                     model, window = self._cached_model(tile, pixelwise)
-                    out[spatial + tile.core] = function(model)[spatial + window]
+                    yield tile, function(model, tile, window)
                     bar.update()
-                return out
+                return
             inputs = {"folder": str(self.path), "manifest": self.manifest,
                       "config": self.config, "function": function, "pixelwise": pixelwise}
             with open_executor(self.executor, self.config.execution) as executor:
-                cores = counted(executor.map(_tile_core, self.tiles, inputs, 1), bar)
-                for core, tile in zip(cores, self.tiles):
-                    out[spatial + tile.core] = core
-        return out
+                results = counted(executor.map(_tile_result, self.tiles, inputs, 1), bar)
+                yield from zip(self.tiles, results)
 
     # --- tiles -----------------------------------------------------------------------------
 
@@ -396,16 +408,28 @@ class TileCall:
         return getattr(model, self.method)(self.argument)
 
 
-def _tile_core(tile: Tile, inputs: dict) -> np.ndarray:
-    """``inputs["function"]`` of one tile's model, its core (a task of the executor)."""
+class CoreOf:
+    """``function(tile_model)`` cut to the tile's core: the per-tile call of
+    :meth:`TiledSuperresModel.map_tiles` (picklable when ``function`` is)."""
+
+    def __init__(self, function) -> None:
+        self.function = function
+
+    def __call__(self, model, tile: Tile, window: tuple[slice, slice]) -> np.ndarray:
+        result = self.function(model)
+        spatial = (slice(None),) * (result.ndim - 3)
+        return np.ascontiguousarray(result[spatial + window])
+
+
+def _tile_result(tile: Tile, inputs: dict):
+    """``inputs["function"](tile_model, tile, window)`` of one tile (a task of the executor,
+    :meth:`TiledSuperresModel.iter_tiles`)."""
     from relume.executor import SerialExecutor
 
     model = read_tile_model(Path(inputs["folder"]), tile, inputs["config"], SerialExecutor(),
                             inputs["manifest"])
     model, window = core_model(model, tile, inputs["pixelwise"])
-    result = inputs["function"](model)
-    spatial = (slice(None),) * (result.ndim - 3)
-    return np.ascontiguousarray(result[spatial + window])
+    return inputs["function"](model, tile, window)
 
 
 def core_model(model, tile: Tile, pixelwise: bool):

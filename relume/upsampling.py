@@ -26,7 +26,7 @@ import numpy as np
 
 from relume.config import DEFAULTS, Config
 from relume.executor import Executor, SerialExecutor, counted
-from relume.field import ReflectanceField
+from relume.field import ReflectanceField, window_length
 from relume.segmentation import pack_shadow_maps, unpack_shadow_maps
 from relume.sphere import barycentric_weights, edges, normalize, triangulate
 
@@ -84,10 +84,11 @@ class SparseLayers:
         return sum(a.nbytes + b.nbytes for a, b in zip(self.indices, self.values))
 
     def window(self, rows: slice, cols: slice) -> "SparseLayers":
-        """The layers of the pixels ``[rows, cols]`` (slices with explicit bounds), each
-        layer's pixels in the same order."""
+        """The layers of the pixels ``[rows, cols]`` (slices with explicit bounds, steps
+        allowed), each layer's pixels in the same order."""
         _, w, c = self.shape
-        window_rows, window_cols = rows.stop - rows.start, cols.stop - cols.start
+        window_rows, window_cols = window_length(rows), window_length(cols)
+        row_step, col_step = rows.step or 1, cols.step or 1
         out = SparseLayers((window_rows, window_cols, c))
         if not self.indices:
             return out
@@ -96,8 +97,12 @@ class SparseLayers:
         row, col = np.divmod(index, w)
         inside = (row >= rows.start) & (row < rows.stop) & (col >= cols.start) & \
             (col < cols.stop)
-        kept = ((row[inside] - rows.start) * window_cols + (col[inside] - cols.start)
-                ).astype(np.int32)
+        if row_step > 1:
+            inside &= (row - rows.start) % row_step == 0
+        if col_step > 1:
+            inside &= (col - cols.start) % col_step == 0
+        kept = ((row[inside] - rows.start) // row_step * window_cols
+                + (col[inside] - cols.start) // col_step).astype(np.int32)
         values = np.concatenate(self.values).reshape(-1, c)[inside]
         kept_before = np.concatenate([[0], np.cumsum(inside)])   # per pixel of ``index``
         bounds = kept_before[np.cumsum([0] + [len(i) for i in self.indices])]
@@ -184,7 +189,8 @@ class UpsampledMaps:
         and the window's columns start and end on a byte (a tile's core in its crop: 64-px
         halos), else the maps unpacked, cut and packed again, 32 at a time."""
         h, w = self.image_shape[:2]
-        if w % 8 == 0 and cols.start % 8 == 0 and cols.stop % 8 == 0:
+        if w % 8 == 0 and cols.start % 8 == 0 and cols.stop % 8 == 0 and \
+                (cols.step or 1) == 1:
             rows_of_bytes = self.lit_packed.reshape(len(self.lit_packed), h, w // 8)
             return np.ascontiguousarray(
                 rows_of_bytes[:, rows, cols.start // 8:cols.stop // 8]).reshape(
@@ -195,9 +201,10 @@ class UpsampledMaps:
                               [:, rows, cols])[0] for first in range(0, count, step)])
 
     def window(self, rows: slice, cols: slice) -> "UpsampledMaps":
-        """The maps of the pixels ``[rows, cols]`` alone (slices with explicit bounds): the
-        same directions, triangles and reports, every per-pixel map cut to the window."""
-        size = (rows.stop - rows.start, cols.stop - cols.start)
+        """The maps of the pixels ``[rows, cols]`` alone (slices with explicit bounds, steps
+        allowed): the same directions, triangles and reports, every per-pixel map cut to the
+        window."""
+        size = (window_length(rows), window_length(cols))
         packed = self._packed_window(rows, cols)
         cut = [None if trust is None else np.ascontiguousarray(trust[rows, cols])
                for trust in (self.flow_trust, self.shadow_trust)]

@@ -186,5 +186,14 @@ def test_a_window_of_a_pixelwise_model_synthesises_the_same_numbers(capture, que
     assert max(extrapolated) > 0.05     # the SH fit ran inside the window
     np.testing.assert_array_equal(part.render(queries), full.render(queries)[:, rows, cols])
     assert part.origin == (6, 9)
+    # every s-th pixel (an export's PCA pixels), and a strided window of a window
+    rows, cols = slice(1, 29, 3), slice(2, 40, 4)
+    strided = full.window(rows, cols)
+    assert strided.shape == (10, 10, 3)
+    np.testing.assert_array_equal(strided.render(queries),
+                                  full.render(queries)[:, rows, cols])
+    nested = part.window(slice(1, 17, 2), slice(0, 22, 3))
+    np.testing.assert_array_equal(nested.render(queries),
+                                  full.render(queries)[:, 7:23:2, 9:31:3])
     with pytest.raises(ModelError, match="no priors, no mixer"):
         relume.fit(capture, "superres", config=CONFIG).window(rows, cols)

@@ -241,6 +241,103 @@ def test_an_export_reads_each_tile_once_and_samples_what_rendering_gives(model_f
             np.testing.assert_allclose(values, stitched, atol=1e-5)
 
 
+def test_a_strided_window_of_a_tile_model_renders_every_sth_pixel(model_folder) -> None:
+    """A stored tile's model (its ``D`` and images read as needed) cut to every s-th pixel
+    renders those pixels of the whole crop: what an export's PCA pass renders."""
+    crop = load_model(model_folder, executor=SerialExecutor()).tile_model(1)
+    rows, cols = slice(1, 64, 3), slice(2, 190, 4)
+    strided = crop.window(rows, cols)
+    assert strided.shape == (21, 47, 3) and crop.shape == (64, 192, 3)
+    queries = np.stack([QUERY, [0.0, 0.6, 0.8], [-0.5, -0.2, 0.84]])
+    np.testing.assert_array_equal(strided.render(queries), crop.render(queries)[:, rows, cols])
+
+
+def _whole_image_openlime(model, settings: Config, folder: Path):
+    """The OpenLIME export of ``model`` with every node value of the image in memory."""
+    from relume.export import model_lights
+    from relume.export.openlime import write_openlime
+    from relume.export.sampling import node_values
+
+    e = settings.export
+    _, samples = node_values(model, e.resolution, model_lights(model), fit=e.node_fit,
+                             oversampling=e.oversampling, ridge=e.node_ridge)
+    folder.mkdir()
+    return write_openlime(folder, samples, e.resolution, planes=e.planes,
+                          max_pixels=e.pca_pixels)
+
+
+def test_an_openlime_export_of_a_tiled_model_streams_the_tiles(model_folder, tile_reads,
+                                                               tmp_path: Path) -> None:
+    """Exported a tile at a time (relume.export.tiles): each tile is read twice (the PCA's
+    every 4th pixel, then every pixel), nothing but the export is left, and the planes are
+    those of the export with the whole image's node values in memory: the same basis bytes,
+    the planes within one level."""
+    from PIL import Image
+
+    from relume.export import export
+
+    settings = Config().with_overrides({"export.resolution": 6, "export.planes": 6,
+                                        "export.pca_pixels": 1024})   # stride 4 here
+    model = load_model(model_folder, executor=SerialExecutor())
+    report = export(model, "openlime", tmp_path / "streamed", settings, viewer=False)
+    assert tile_reads == [0, 1, 2, 3, 0, 1, 2, 3]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["streamed"]   # no scratch left
+    whole = _whole_image_openlime(model, settings, tmp_path / "whole")
+    info = json.loads((report.path / "info.json").read_text())
+    assert info["basis"] == [int(v) for v in whole.basis_bytes]
+    np.testing.assert_allclose(info["materials"][0]["scale"], whole.scale, rtol=1e-6)
+    for j in range(2):
+        plane = np.asarray(Image.open(report.path / f"plane_{j}.jpg"), np.int16)
+        reference = np.asarray(Image.open(tmp_path / "whole" / f"plane_{j}.jpg"), np.int16)
+        assert plane.shape == (64, 256, 3) and np.abs(plane - reference).max() <= 1, j
+
+
+def test_ptm_and_rti_exports_of_a_tiled_model_stream_the_tiles(model_folder, tile_reads,
+                                                               tmp_path: Path) -> None:
+    """The PTM and HSH of a tiled model, a tile at a time (one read of each tile), are the
+    files fitted to the whole image's samples at once."""
+    from relume.export import export, model_lights
+    from relume.export import legacy
+    from relume.export.sampling import node_values
+
+    settings = Config().with_overrides({"export.fit_resolution": 6})
+    model = load_model(model_folder, executor=SerialExecutor())
+    where, samples = node_values(model, 6, model_lights(model), fit="sample")
+    for to, write in (("ptm", legacy.write_ptm), ("rti", legacy.write_rti)):
+        tile_reads.clear()
+        report = export(model, to, tmp_path / f"streamed.{to}", settings)
+        assert tile_reads == [0, 1, 2, 3], to
+        write(tmp_path / f"whole.{to}", where, samples)
+        streamed, whole = (np.frombuffer((tmp_path / f"{name}.{to}").read_bytes(), np.uint8)
+                           for name in ("streamed", "whole"))
+        assert report.bytes == len(whole) and np.mean(streamed == whole) > 0.999, to
+        assert np.abs(streamed.astype(np.int16) - whole).max() <= 1, to
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "streamed.ptm", "streamed.rti", "whole.ptm", "whole.rti"]
+
+
+def test_a_tiled_export_checks_a_tiles_memory_and_the_scratch_disk(model_folder, tmp_path,
+                                                                   monkeypatch) -> None:
+    """The memory check of a tiled model's export counts one tile's samples and the 8-bit
+    result (not the whole image's samples), and the disk its scratch file needs."""
+    from relume import memory, outputs
+    from relume.errors import OptionError, OutputError
+    from relume.export import export
+
+    model = load_model(model_folder, executor=SerialExecutor())
+    settings = Config().with_overrides({"export.resolution": 6, "export.planes": 6})
+    tile_samples = 2 * 36 * 64 * 64 * 3 * 4
+    monkeypatch.setattr(memory, "available_bytes", lambda: tile_samples + 64 * 256 * 18 + 10)
+    monkeypatch.setattr(outputs.shutil, "disk_usage",
+                        lambda path: shutil._ntuple_diskusage(1 << 40, 0, 1000))
+    with pytest.raises(OutputError, match="scratch file"):
+        export(model, "openlime", tmp_path / "out", settings, viewer=False)
+    monkeypatch.setattr(memory, "available_bytes", lambda: tile_samples)
+    with pytest.raises(OptionError, match="a tile at a time .* 64-px tile"):
+        export(model, "openlime", tmp_path / "out", settings, viewer=False)
+    assert not any(tmp_path.iterdir())
+
+
 def test_an_exports_normals_are_estimated_tile_by_tile(model_folder, wide_field,
                                                      tile_reads) -> None:
     """``normals.jpg`` of a tiled model's export: photometric stereo on each tile's crop, read

@@ -28,9 +28,12 @@ def test_a_window_of_the_layers_and_maps_is_their_pixels_there(scene_maps) -> No
     maps = upsample_maps(directions, truth.lit, truth.specular, levels=1)
     maps.shadow_trust = np.random.default_rng(2).random(maps.image_shape[:2]).astype(np.float32)
     # any window, and one on whole bytes of the packed maps (a tile's core: sliced as bytes)
-    for rows, cols in ((slice(5, 40), slice(17, 58)), (slice(3, 45), slice(8, 56))):
+    # and every s-th pixel (an export's PCA pixels)
+    for rows, cols in ((slice(5, 40), slice(17, 58)), (slice(3, 45), slice(8, 56)),
+                       (slice(1, 44, 3), slice(8, 56, 4))):
         part = maps.window(rows, cols)
-        assert part.image_shape == (rows.stop - rows.start, cols.stop - cols.start, 3)
+        assert part.image_shape == (len(range(rows.start, rows.stop, rows.step or 1)),
+                                    len(range(cols.start, cols.stop, cols.step or 1)), 3)
         assert part.flow_trust is None
         np.testing.assert_array_equal(part.lit_all(), maps.lit_all()[:, rows, cols])
         np.testing.assert_array_equal(part.shadow_trust, maps.shadow_trust[rows, cols])

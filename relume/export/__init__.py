@@ -33,7 +33,8 @@ import numpy as np
 
 from relume.config import Config
 from relume.errors import OptionError
-from relume.export.sampling import node_values
+from relume.export.sampling import node_fitter, node_values
+from relume.export.tiles import is_tiled, scratch_bytes, tiled_planes, tiled_hsh, tiled_ptm
 
 __all__ = ["ExportReport", "FORMATS", "check_memory", "export", "export_size", "load_export",
            "model_lights"]
@@ -94,12 +95,19 @@ def _grid_samples(model, resolution: int, settings, progress: bool
                        progress=progress)
 
 
-def check_memory(model, resolution: int, path: Path) -> None:
+def check_memory(model, resolution: int, path: Path, to: str = "openlime",
+                 planes: int = 18) -> None:
     """Refuse an export whose samples would not fit in memory, before any work: the node
-    values and the samples they are fitted from, ``2 resolution^2`` float32 images."""
+    values and the samples they are fitted from, ``2 resolution^2`` float32 images. A model
+    fitted tile by tile is exported a tile at a time (:mod:`relume.export.tiles`): then one
+    tile's samples, the 8-bit result of the whole image and, for ``openlime``, its normals
+    (the disk for the scratch file of coefficients is checked too)."""
     from relume.memory import GIB, available_bytes, field_bytes
 
     h, w, _ = model.shape
+    if is_tiled(model):
+        _check_tiled_resources(model, resolution, path, to, planes)
+        return
     need = field_bytes(2 * resolution ** 2, h, w, 3)
     available = available_bytes()
     if available is not None and need > available:
@@ -108,6 +116,29 @@ def check_memory(model, resolution: int, path: Path) -> None:
             f"{need / GIB:.1f} GiB of memory ({2 * resolution ** 2} float32 images) but "
             f"{available / GIB:.1f} GiB are available; use a smaller --resolution, or load a "
             "part of the capture with --crop X,Y,W,H or --scale 0.5")
+
+
+def _check_tiled_resources(model, resolution: int, path: Path, to: str, planes: int) -> None:
+    """:func:`check_memory` of a model exported a tile at a time, and its scratch disk."""
+    from relume.export import legacy
+    from relume.memory import GIB, available_bytes, field_bytes
+    from relume.outputs import check_free_space, work_folder
+
+    h, w, _ = model.shape
+    side = max(max(t.core[0].stop - t.core[0].start, t.core[1].stop - t.core[1].start)
+               for t in model.tiles)
+    per_pixel = {"openlime": planes + 12, "ptm": 9, "rti": 3 * legacy.HSH_ORDER ** 2}[to]
+    need = field_bytes(2 * resolution ** 2, side, side, 3) + h * w * per_pixel
+    available = available_bytes()
+    if available is not None and need > available:
+        raise OptionError(
+            f"{path}: exporting {w}x{h} pixels a tile at a time at resolution {resolution} "
+            f"needs about {need / GIB:.1f} GiB of memory (a {side}-px tile's "
+            f"{2 * resolution ** 2} float32 samples and the 8-bit result) but "
+            f"{available / GIB:.1f} GiB are available; use a smaller --resolution")
+    check_free_space(work_folder(path), scratch_bytes(model, to, planes),
+                     "the float64 coefficients of every pixel, a scratch file removed "
+                     "afterwards")
 
 
 def _manifest(model, to: str, config: Config, extra: dict) -> str:
@@ -153,7 +184,7 @@ def export(model, to: str, path: str | Path, config: Config | None = None, *,
     ExportReport
     """
     from relume.capture import atomic_directory
-    from relume.outputs import check_output
+    from relume.outputs import check_output, work_folder
 
     config = config or Config()
     if to not in FORMATS:
@@ -170,14 +201,16 @@ def export(model, to: str, path: str | Path, config: Config | None = None, *,
                               f"not --to {to}")
         return _export_file(model, to, path, config, overwrite, progress)
     check_output(path, overwrite)
-    check_memory(model, config.export.resolution, path)
+    check_memory(model, config.export.resolution, path, to, config.export.planes)
     seconds = {}
     with atomic_directory(path) as tmp:
-        count = _write_layer(model, tmp, config, progress, normals, seconds)
+        count = _write_layer(model, tmp, config, progress, normals, seconds,
+                             work_folder(path))
         layers = [(model.name, ".")]
         if compare is not None:
             (tmp / COMPARE).mkdir()
-            count += _write_layer(compare, tmp / COMPARE, config, progress, None, {})
+            count += _write_layer(compare, tmp / COMPARE, config, progress, None, {},
+                                  work_folder(path))
             layers.append((compare.name, COMPARE))
         if viewer:
             from relume.export.viewer import write_viewer
@@ -189,13 +222,27 @@ def export(model, to: str, path: str | Path, config: Config | None = None, *,
     return ExportReport(path, to, export_size(path), count, seconds)
 
 
-def _write_layer(model, folder: Path, config: Config, progress: bool, normals, seconds: dict
-                 ) -> int:
-    """One OpenLIME export of ``model`` into ``folder``; returns the directions sampled."""
-    from relume.export.openlime import write_openlime
+def _write_layer(model, folder: Path, config: Config, progress: bool, normals, seconds: dict,
+                 work: Path) -> int:
+    """One OpenLIME export of ``model`` into ``folder`` (a model fitted tile by tile: a tile
+    at a time, its scratch file in ``work``); returns the directions sampled."""
+    from relume.export.openlime import write_openlime, write_planes
 
     settings = config.export
     start = time.perf_counter()
+    if is_tiled(model):
+        where, fit_nodes = node_fitter(settings.resolution, model_lights(model),
+                                       settings.node_fit, settings.oversampling,
+                                       settings.node_ridge)
+        fit = tiled_planes(model, fit_nodes, len(where), settings.planes, settings.pca_pixels,
+                           work, progress)
+        seconds["sampling"] = time.perf_counter() - start     # and the fit, tile by tile
+        start = time.perf_counter()
+        write_planes(folder, fit, settings.resolution, quality=settings.quality,
+                     lights=model_lights(model), normals=normals, deepzoom=settings.deepzoom,
+                     tile_size=settings.tile_size)
+        seconds["fit_and_write"] = time.perf_counter() - start
+        return len(where)
     grid, samples = _grid_samples(model, settings.resolution, settings, progress)
     seconds["sampling"] = time.perf_counter() - start
     start = time.perf_counter()
@@ -217,8 +264,10 @@ def _export_file(model, to: str, path: Path, config: Config, overwrite: bool,
         raise OptionError(f"-o {str(path)!r}: a --to {to} export is one file ending in "
                           f"{SUFFIXES[to]} (e.g. -o out/object{SUFFIXES[to]})")
     check_output(path, overwrite, what="file")
-    check_memory(model, config.export.fit_resolution, path)
+    check_memory(model, config.export.fit_resolution, path, to)
     start = time.perf_counter()
+    if is_tiled(model):
+        return _export_file_tiled(model, to, path, config, progress)
     # PTM and HSH are least-squares fits of their own bases: to point samples of the model
     where, samples = node_values(model, config.export.fit_resolution, model_lights(model),
                                  fit="sample", progress=progress)
@@ -226,6 +275,30 @@ def _export_file(model, to: str, path: Path, config: Config, overwrite: bool,
     start = time.perf_counter()
     writer = legacy.write_ptm if to == "ptm" else legacy.write_rti
     writer(path, where, samples)
+    seconds["fit_and_write"] = time.perf_counter() - start
+    return ExportReport(path, to, export_size(path), len(where), seconds)
+
+
+def _export_file_tiled(model, to: str, path: Path, config: Config, progress: bool
+                       ) -> ExportReport:
+    """:func:`_export_file` of a model fitted tile by tile, a tile at a time
+    (:mod:`relume.export.tiles`)."""
+    from relume.export import legacy
+    from relume.outputs import work_folder
+
+    start = time.perf_counter()
+    where, fit_nodes = node_fitter(config.export.fit_resolution, model_lights(model), "sample")
+    if to == "ptm":
+        codes, scales, biases, rgb = tiled_ptm(model, fit_nodes, where, work_folder(path),
+                                               progress)
+        content = legacy.ptm_bytes(codes, scales, biases, rgb)
+    else:
+        codes, scales, biases = tiled_hsh(model, fit_nodes, where, legacy.HSH_ORDER,
+                                          work_folder(path), progress)
+        content = legacy.rti_bytes(codes, scales, biases)
+    seconds = {"sampling": time.perf_counter() - start}      # and the fit, tile by tile
+    start = time.perf_counter()
+    legacy._write_atomically(path, content)
     seconds["fit_and_write"] = time.perf_counter() - start
     return ExportReport(path, to, export_size(path), len(where), seconds)
 

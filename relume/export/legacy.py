@@ -100,6 +100,8 @@ PTM_VERSION = "PTM_1.2"
 PTM_FORMAT = "PTM_FORMAT_LRGB"
 HSH_COMMENT = "#HSH1.2"
 HSH_TYPE = 3
+#: The HSH order an export writes (9 terms; 2 gives 4).
+HSH_ORDER = 3
 #: RTIViewer's largest polar angle for HSH (``defaultrendering.h`` ``applyHSH``)
 RTIVIEWER_MAX_THETA = math.pi / 2 - 0.04
 #: RTIViewer truncates to bytes: aim half a level up so that it rounds
@@ -129,7 +131,7 @@ def ptm_basis(directions: np.ndarray) -> np.ndarray:
     return np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=-1)
 
 
-def rtiviewer_hsh(directions: np.ndarray, order: int = 3) -> np.ndarray:
+def rtiviewer_hsh(directions: np.ndarray, order: int = HSH_ORDER) -> np.ndarray:
     """Hemispherical harmonics as RTIViewer renders an ``.rti`` (``util.h`` ``getHSH``).
 
     :func:`relume.sphere.hsh` at the direction whose polar angle is clamped to
@@ -244,7 +246,7 @@ def fit_lrgb_ptm(directions: np.ndarray, samples: np.ndarray) -> tuple[np.ndarra
     return luminance, rgb
 
 
-def fit_hsh(directions: np.ndarray, samples: np.ndarray, order: int = 3) -> np.ndarray:
+def fit_hsh(directions: np.ndarray, samples: np.ndarray, order: int = HSH_ORDER) -> np.ndarray:
     """Least-squares HSH of display-encoded samples, per channel, in RTIViewer's basis
     (:func:`rtiviewer_hsh`).
 
@@ -281,33 +283,48 @@ def fit_hsh(directions: np.ndarray, samples: np.ndarray, order: int = 3) -> np.n
 def _quantise_ptm(luminance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bytes (H, W, 6), integer scales (6,) and integer biases (6,) for RTIViewer's
     ``int((byte - bias) * scale)`` (module docstring)."""
+    scales, biases = ptm_quantisation(luminance.min(axis=(1, 2)), luminance.max(axis=(1, 2)))
+    return ptm_codes(np.moveaxis(luminance, 0, -1), scales, biases), scales, biases
+
+
+def ptm_quantisation(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Integer scales and biases (6,) of the luminance coefficients, from each one's lowest
+    and highest value over the image (the range always holds 0)."""
     scales = np.empty(6, dtype=np.int64)
     biases = np.empty(6, dtype=np.int64)
-    codes = np.empty(luminance.shape[1:] + (6,), dtype=np.uint8)
-    for i, values in enumerate(luminance):
-        low = min(0.0, float(values.min()))
-        high = max(0.0, float(values.max()))
-        scale = max(1, math.ceil((high - low) / 254.0))
-        bias = math.ceil(-low / scale)
-        scales[i], biases[i] = scale, bias
-        codes[..., i] = np.clip(np.rint(values / scale) + bias, 0, 255).astype(np.uint8)
-    return codes, scales, biases
+    for i in range(6):
+        lowest, highest = min(0.0, float(low[i])), max(0.0, float(high[i]))
+        scales[i] = max(1, math.ceil((highest - lowest) / 254.0))
+        biases[i] = math.ceil(-lowest / scales[i])
+    return scales, biases
+
+
+def ptm_codes(luminance: np.ndarray, scales: np.ndarray, biases: np.ndarray) -> np.ndarray:
+    """Bytes (..., 6) of luminance coefficients (..., 6) under :func:`ptm_quantisation`."""
+    return np.clip(np.rint(luminance / scales) + biases, 0, 255).astype(np.uint8)
 
 
 def _quantise_hsh(coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bytes (H, W, 3, k), float32 scales (k,) and biases (k,) for RTIViewer's
     ``byte / 255 * scale + bias``."""
-    k = len(coefficients)
-    scales = np.empty(k, dtype=np.float32)
-    biases = np.empty(k, dtype=np.float32)
-    codes = np.empty(coefficients.shape[1:] + (k,), dtype=np.uint8)
-    for j, values in enumerate(coefficients):
-        low, high = float(values.min()), float(values.max())
-        biases[j] = np.float32(low)
-        scales[j] = np.float32(max(high - low, 1e-6))
-        level = (values - np.float64(biases[j])) / np.float64(scales[j]) * 255.0
-        codes[..., j] = np.clip(np.rint(level), 0, 255).astype(np.uint8)
-    return codes, scales, biases
+    axes = tuple(range(1, coefficients.ndim))
+    scales, biases = hsh_quantisation(coefficients.min(axis=axes), coefficients.max(axis=axes))
+    return hsh_codes(np.moveaxis(coefficients, 0, -1), scales, biases), scales, biases
+
+
+def hsh_quantisation(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float32 scales and biases (k,) of the HSH terms, from each one's lowest and highest
+    value over the image and the colours."""
+    biases = np.asarray(low, dtype=np.float64).astype(np.float32)
+    scales = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64),
+                        1e-6).astype(np.float32)
+    return scales, biases
+
+
+def hsh_codes(coefficients: np.ndarray, scales: np.ndarray, biases: np.ndarray) -> np.ndarray:
+    """Bytes (..., k) of HSH coefficients (..., k) under :func:`hsh_quantisation`."""
+    level = (coefficients - biases.astype(np.float64)) / scales.astype(np.float64) * 255.0
+    return np.clip(np.rint(level), 0, 255).astype(np.uint8)
 
 
 # --------------------------------------------------------------------------------------------
@@ -384,7 +401,7 @@ def rti_bytes(codes: np.ndarray, scales: np.ndarray, biases: np.ndarray) -> byte
 
 
 def write_rti(path: str | Path, directions: np.ndarray, samples: np.ndarray, *,
-              order: int = 3) -> int:
+              order: int = HSH_ORDER) -> int:
     """Write RTIViewer's HSH ``.rti`` file fitted to ``samples``.
 
     :func:`fit_hsh` per channel, per-term float scale/bias quantisation and the layout of the

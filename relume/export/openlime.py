@@ -42,7 +42,8 @@ from relume.errors import CaptureError
 from relume.export.sampling import octahedral_lookup
 from relume.relight import RelightingModel
 
-__all__ = ["OpenLIMEModel", "PlaneFit", "fit_planes", "read_openlime", "write_openlime"]
+__all__ = ["OpenLIMEModel", "PixelMoments", "PlaneFit", "fit_planes", "pca_stride",
+           "read_openlime", "write_openlime", "write_planes"]
 
 INFO = "info.json"
 _PCA_BLOCK = 8192  # pixels per block of the covariance and the coefficient fit
@@ -84,28 +85,55 @@ def _row_blocks(height: int, width: int) -> list[slice]:
     return [slice(r, min(r + rows, height)) for r in range(0, height, rows)]
 
 
+def pca_stride(height: int, width: int, max_pixels: int) -> int:
+    """The step of the regular subsample (every ``stride``-th row and column) of at most
+    about ``max_pixels`` pixels that the PCA's covariance is computed from."""
+    return max(1, math.ceil(math.sqrt(height * width / max_pixels)))
+
+
+class PixelMoments:
+    """The sums the PCA's mean and covariance come from: of the pixel vectors, of their outer
+    products and their count, added block by block (or tile by tile, :meth:`merge`)."""
+
+    def __init__(self, dim: int) -> None:
+        self.total, self.outer, self.count = np.zeros(dim), np.zeros((dim, dim)), 0
+
+    @classmethod
+    def of(cls, samples: np.ndarray) -> "PixelMoments":
+        """The moments of every pixel of ``samples`` (q, h, w, 3), in blocks of rows."""
+        moments = cls(samples.shape[0] * 3)
+        for rows in _row_blocks(samples.shape[1], samples.shape[2]):
+            x = _pixel_vectors(samples, rows)
+            moments.total += x.sum(axis=0)
+            moments.outer += x.T @ x
+            moments.count += len(x)
+        return moments
+
+    def merge(self, other: "PixelMoments") -> None:
+        """Add the moments of other pixels."""
+        self.total += other.total
+        self.outer += other.outer
+        self.count += other.count
+
+    def principal_components(self, planes: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mean (D,) and the ``planes`` leading unit eigenvectors (planes, D) of the
+        covariance, each with its largest component positive (a deterministic sign)."""
+        mean = self.total / self.count
+        covariance = self.outer / self.count - np.outer(mean, mean)
+        values, vectors = np.linalg.eigh(covariance)
+        order = np.argsort(values)[::-1][:planes]
+        leading = vectors[:, order].T
+        signs = np.sign(leading[np.arange(len(leading)), np.argmax(np.abs(leading), axis=1)])
+        return mean, leading * np.where(signs == 0, 1.0, signs)[:, None]
+
+
 def _principal_components(samples: np.ndarray, planes: int, max_pixels: int
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Mean (D,) and the ``planes`` leading unit eigenvectors (planes, D) of the covariance
     of the pixel vectors, from a regular subsample of at most ``max_pixels`` pixels."""
-    q, h, w, _ = samples.shape
-    stride = max(1, math.ceil(math.sqrt(h * w / max_pixels)))
-    sub = samples[:, ::stride, ::stride]
-    dim = q * 3
-    total, outer, count = np.zeros(dim), np.zeros((dim, dim)), 0
-    for rows in _row_blocks(sub.shape[1], sub.shape[2]):
-        x = _pixel_vectors(sub, rows)
-        total += x.sum(axis=0)
-        outer += x.T @ x
-        count += len(x)
-    mean = total / count
-    covariance = outer / count - np.outer(mean, mean)
-    values, vectors = np.linalg.eigh(covariance)
-    order = np.argsort(values)[::-1][:planes]
-    leading = vectors[:, order].T
-    # a deterministic sign: the largest component of each vector positive
-    signs = np.sign(leading[np.arange(len(leading)), np.argmax(np.abs(leading), axis=1)])
-    return mean, leading * np.where(signs == 0, 1.0, signs)[:, None]
+    _, h, w, _ = samples.shape
+    stride = pca_stride(h, w, max_pixels)
+    return PixelMoments.of(samples[:, ::stride, ::stride]).principal_components(planes)
 
 
 def _quantise_basis(mean: np.ndarray, vectors: np.ndarray
@@ -133,12 +161,23 @@ def _fit_coefficients(samples: np.ndarray, mean: np.ndarray, vectors: np.ndarray
 def _quantise_coefficients(coefficients: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """8-bit planes with ``r = (byte / 255 - bias) * scale`` over each coefficient's range."""
-    low = coefficients.min(axis=(0, 1))
-    high = coefficients.max(axis=(0, 1))
+    scale, bias = coefficient_quantisation(coefficients.min(axis=(0, 1)),
+                                           coefficients.max(axis=(0, 1)))
+    return coefficient_bytes(coefficients, scale, bias), scale, bias
+
+
+def coefficient_quantisation(low: np.ndarray, high: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """``scale`` and ``bias`` (planes,) of the 8-bit planes, from each coefficient's lowest
+    and highest value over the image."""
     scale = np.where(high > low, high - low, 1e-6)
-    bias = -low / scale
-    planes = np.clip(np.round((coefficients / scale + bias) * 255.0), 0, 255).astype(np.uint8)
-    return planes, scale, bias
+    return scale, -low / scale
+
+
+def coefficient_bytes(coefficients: np.ndarray, scale: np.ndarray, bias: np.ndarray
+                      ) -> np.ndarray:
+    """The bytes of coefficients (..., planes) under :func:`coefficient_quantisation`."""
+    return np.clip(np.round((coefficients / scale + bias) * 255.0), 0, 255).astype(np.uint8)
 
 
 def fit_planes(samples: np.ndarray, planes: int = 18, max_pixels: int = 262144) -> PlaneFit:
@@ -226,9 +265,20 @@ def write_openlime(folder: str | Path, samples: np.ndarray, resolution: int, *,
     -------
     PlaneFit
     """
-    folder = Path(folder)
     fit = fit_planes(samples, planes, max_pixels)
-    _, h, w, _ = samples.shape
+    write_planes(folder, fit, resolution, quality=quality, lights=lights, normals=normals,
+                 deepzoom=deepzoom, tile_size=tile_size)
+    return fit
+
+
+def write_planes(folder: str | Path, fit: PlaneFit, resolution: int, *, quality: int = 95,
+                 lights: np.ndarray | None = None, normals: np.ndarray | None = None,
+                 deepzoom: bool = False, tile_size: int = 256) -> None:
+    """Write the files of an OpenLIME export of the fitted planes ``fit`` into ``folder``
+    (:func:`write_openlime`, whose parameters these are): ``plane_N.jpg``, the deepzoom
+    tiles, ``normals.jpg`` and ``info.json``."""
+    folder = Path(folder)
+    h, w = fit.planes.shape[:2]
     if deepzoom and not deepzoom_levels(w, h, tile_size):
         warnings.warn(f"{w}x{h} is at most half a {tile_size}-px tile, too small for deepzoom: "
                       "only the plain plane images are written", stacklevel=2)
@@ -243,7 +293,6 @@ def write_openlime(folder: str | Path, samples: np.ndarray, resolution: int, *,
         (folder / "normals.jpg").write_bytes(encode_jpeg(encoded.astype(np.uint8), 100))
     info = info_json(fit, w, h, resolution, quality, lights)
     (folder / INFO).write_text(json.dumps(info, separators=(",", ":")) + "\n")
-    return fit
 
 
 def deepzoom_levels(width: int, height: int, tile_size: int) -> list[tuple[int, int]]:

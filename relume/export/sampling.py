@@ -37,8 +37,8 @@ import scipy.sparse
 from relume import sphere
 from relume.color import linear_to_srgb
 
-__all__ = ["lowest_elevation_deg", "node_values", "octahedral_directions", "octahedral_lookup",
-           "sample_srgb", "sampling_directions"]
+__all__ = ["lowest_elevation_deg", "node_fitter", "node_values", "octahedral_directions",
+           "octahedral_lookup", "sample_srgb", "sampling_directions"]
 
 
 def octahedral_directions(resolution: int) -> np.ndarray:
@@ -215,13 +215,7 @@ def node_values(model, resolution: int, lights: np.ndarray, fit: str = "least_sq
         Where each node was sampled.
     values : ndarray, shape (resolution^2, H, W, 3), float32
     """
-    if fit not in ("least_squares", "sample"):
-        raise ValueError(f"node fit must be 'least_squares' or 'sample', got {fit!r}")
-    lowest = lowest_elevation_deg(lights) if len(lights) else 0.0
-    where = sampling_directions(octahedral_directions(resolution), lowest)
-    fit_nodes = partial(_fitted_node_values, where=where, resolution=resolution,
-                        lowest=lowest, fit=fit, oversampling=oversampling, ridge=ridge,
-                        block=block)
+    where, fit_nodes = node_fitter(resolution, lights, fit, oversampling, ridge, block)
     if hasattr(model, "map_tiles"):
         # a model fitted tile by tile: each tile renders every direction at once, reading its
         # state and synthesising its dense images once (every step below is per pixel)
@@ -229,6 +223,21 @@ def node_values(model, resolution: int, lights: np.ndarray, fit: str = "least_sq
         return where, model.map_tiles(fit_nodes, (len(where), h, w, 3), progress=progress,
                                       desc="sampling", pixelwise=True)
     return where, fit_nodes(model, progress=progress)
+
+
+def node_fitter(resolution: int, lights: np.ndarray, fit: str = "least_squares",
+                oversampling: int = 4, ridge: float = 0.01, block: int = 8):
+    """``(where, fit_nodes)``: where the grid's nodes are sampled, and the picklable function
+    giving a model's node values over all of its pixels, ``fit_nodes(model)`` of shape
+    (resolution^2, H, W, 3) (the parameters of :func:`node_values`; every step is per pixel,
+    so a caller may give it one spatial tile's model at a time, :mod:`relume.export.tiles`)."""
+    if fit not in ("least_squares", "sample"):
+        raise ValueError(f"node fit must be 'least_squares' or 'sample', got {fit!r}")
+    lowest = lowest_elevation_deg(lights) if len(lights) else 0.0
+    where = sampling_directions(octahedral_directions(resolution), lowest)
+    return where, partial(_fitted_node_values, where=where, resolution=resolution,
+                          lowest=lowest, fit=fit, oversampling=oversampling, ridge=ridge,
+                          block=block)
 
 
 def _fitted_node_values(model, where: np.ndarray, resolution: int, lowest: float, fit: str,
@@ -247,10 +256,26 @@ def _fitted_node_values(model, where: np.ndarray, resolution: int, lowest: float
     design = bilinear_matrix(spread, resolution)
     normal = (design.T @ design).toarray()
     pull = ridge * float(np.mean(np.diag(normal)))
-    # (A^T A + pull I)^-1 (A^T spread_samples + pull samples), A^T applied block by block
-    right = pull * samples.reshape(len(where), -1)
+    # (A^T A + pull I)^-1 (A^T spread_samples + pull samples), A^T applied block by block;
+    # in place and a few columns at a time, so that a 512-px tile at resolution 16 holds one
+    # stack of node values (0.8 GB), not three (its float64 products were 1.6 GB)
+    right = samples.reshape(len(where), -1)
+    right *= pull
     for start in range(0, len(spread), 4 * block):
         rendered = sample_srgb(model, spread[start:start + 4 * block], block=block)
-        right += design[start:start + 4 * block].T @ rendered.reshape(len(rendered), -1)
+        transposed = design[start:start + 4 * block].T
+        values = rendered.reshape(len(rendered), -1)
+        for columns in _column_blocks(values.shape[1]):
+            right[:, columns] += transposed @ values[:, columns]
     inverse = np.linalg.inv(normal + pull * np.eye(len(where))).astype(np.float32)
-    return (inverse @ right).reshape(samples.shape)
+    for columns in _column_blocks(right.shape[1]):
+        right[:, columns] = inverse @ right[:, columns]
+    return samples
+
+
+#: Values per row of a block of :func:`_column_blocks` (a 256-node block: 64 MiB of float64).
+_COLUMN_BLOCK = 1 << 15
+
+
+def _column_blocks(count: int) -> list[slice]:
+    return [slice(c, min(c + _COLUMN_BLOCK, count)) for c in range(0, count, _COLUMN_BLOCK)]
