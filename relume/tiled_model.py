@@ -347,7 +347,8 @@ class TiledSuperresModel(RelightingModel):
                       "config": self.config, "function": function, "pixelwise": pixelwise}
             with open_executor(self.executor, self.config.execution) as executor:
                 results = counted(executor.map(_tile_result, self.tiles, inputs, 1), bar)
-                yield from zip(self.tiles, results)
+                for result, tile in zip(results, self.tiles):   # results first: the bar
+                    yield tile, result                          # counts the last tile too
 
     # --- tiles -----------------------------------------------------------------------------
 

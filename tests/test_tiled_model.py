@@ -316,6 +316,20 @@ def test_ptm_and_rti_exports_of_a_tiled_model_stream_the_tiles(model_folder, til
         "streamed.ptm", "streamed.rti", "whole.ptm", "whole.rti"]
 
 
+def test_a_tile_by_tile_stage_logs_every_tile_it_did(model_folder, capsys,
+                                                     monkeypatch) -> None:
+    """Off a terminal a stage over the tiles (here normals on the executor, 4 tiles) ends
+    with a log line that counts all of them (log lines every 10 ms here, not 30 s)."""
+    from functools import partial
+
+    from relume import progress
+    from relume.normals import unit_normals
+
+    monkeypatch.setattr(progress, "progress", partial(progress.progress, interval=0.01))
+    unit_normals(load_model(model_folder, executor=SerialExecutor()), progress=True)
+    assert "normals: 4/4 tile done" in capsys.readouterr().err
+
+
 def test_a_tiled_export_checks_a_tiles_memory_and_the_scratch_disk(model_folder, tmp_path,
                                                                    monkeypatch) -> None:
     """The memory check of a tiled model's export counts one tile's samples and the 8-bit
