@@ -333,7 +333,8 @@ def test_a_tile_by_tile_stage_logs_every_tile_it_did(model_folder, capsys,
 def test_a_tiled_export_checks_a_tiles_memory_and_the_scratch_disk(model_folder, tmp_path,
                                                                    monkeypatch) -> None:
     """The memory check of a tiled model's export counts one tile's samples and the 8-bit
-    result (not the whole image's samples), and the disk its scratch file needs."""
+    result (not the whole image's samples), and the disk its scratch file needs; a model
+    exported beside it for comparison is checked as the whole image it holds."""
     from relume import memory, outputs
     from relume.errors import OptionError, OutputError
     from relume.export import export
@@ -346,6 +347,11 @@ def test_a_tiled_export_checks_a_tiles_memory_and_the_scratch_disk(model_folder,
                         lambda path: shutil._ntuple_diskusage(1 << 40, 0, 1000))
     with pytest.raises(OutputError, match="scratch file"):
         export(model, "openlime", tmp_path / "out", settings, viewer=False)
+    monkeypatch.setattr(outputs.shutil, "disk_usage",
+                        lambda path: shutil._ntuple_diskusage(1 << 40, 0, 1 << 40))
+    with pytest.raises(OptionError, match="256x64 pixels at --resolution 6 needs"):
+        export(model, "openlime", tmp_path / "out", settings, viewer=False,   # a linear
+               compare=relight.fit(model.measured_field(), "linear"))       # model in memory
     monkeypatch.setattr(memory, "available_bytes", lambda: tile_samples)
     with pytest.raises(OptionError, match="a tile at a time .* 64-px tile"):
         export(model, "openlime", tmp_path / "out", settings, viewer=False)

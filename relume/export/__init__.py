@@ -202,6 +202,8 @@ def export(model, to: str, path: str | Path, config: Config | None = None, *,
         return _export_file(model, to, path, config, overwrite, progress)
     check_output(path, overwrite)
     check_memory(model, config.export.resolution, path, to, config.export.planes)
+    if compare is not None:       # (a tiled model's capture can be far larger than memory)
+        check_memory(compare, config.export.resolution, path, to, config.export.planes)
     seconds = {}
     with atomic_directory(path) as tmp:
         count = _write_layer(model, tmp, config, progress, normals, seconds,

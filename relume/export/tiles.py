@@ -19,7 +19,7 @@ those come back. What is global in a format is gathered first:
 * ``ptm``, ``rti``: one pass; the per-pixel fits need nothing global.
 
 Every format then quantises its coefficients over their range in the whole image, so they
-wait in a scratch file in the export's work folder (``.NAME.relume-work``, float64,
+wait in a scratch file (:class:`Scratch`) in the export's work folder (``.NAME.relume-work``, float64,
 ``coefficients x 8`` bytes a pixel: 3.5 GB for 18 planes of 24 MP), removed when the export is
 written; the parent process holds the 8-bit result (18 bytes a pixel for 18 planes).
 
@@ -205,26 +205,35 @@ class TileReduction:
 
 class Scratch:
     """The float64 coefficients (H, W, ..., k) of every pixel in a scratch file in the folder
-    ``work/``:data:`SCRATCH` (a NumPy memory map), with each coefficient's lowest and highest
-    value so far; the folder is removed on leaving the context (and, left by a killed export,
-    on entering it)."""
+    ``work/``:data:`SCRATCH`, with each coefficient's lowest and highest value so far; the
+    folder is removed on leaving the context (and, left by a killed export, on entering it).
+
+    The file is written and read with plain file calls, a row of a tile at a time, not mapped
+    into memory: the pages of a memory map count in the process's resident memory (the 6 MP
+    export's CLI held 1.35 GiB, most of it its 0.9 GB scratch map)."""
 
     def __init__(self, work: Path, shape: tuple[int, ...]) -> None:
-        self.work, self.shape = Path(work), shape
+        self.work, self.shape = Path(work), tuple(int(v) for v in shape)
+        self.per_pixel = int(np.prod(self.shape[2:]))
 
     def __enter__(self) -> "Scratch":
         self.folder = self.work / SCRATCH
         shutil.rmtree(self.folder, ignore_errors=True)      # left by a killed export
         self.folder.mkdir(parents=True)
-        self.values = np.lib.format.open_memmap(self.folder / "coefficients.npy", mode="w+",
-                                                dtype=np.float64, shape=self.shape)
+        self.file = open(self.folder / "coefficients.f64", "w+b")
+        self.file.truncate(int(np.prod(self.shape)) * 8)
         self.low = np.full(self.shape[-1], np.inf)
         self.high = np.full(self.shape[-1], -np.inf)
         return self
 
     def put(self, core: tuple[slice, slice], values: np.ndarray) -> None:
         """The coefficients of the pixels ``core`` of the image."""
-        self.values[core] = values
+        rows, cols = core
+        values = np.ascontiguousarray(values, np.float64)
+        width = self.shape[1]
+        for row, line in zip(range(rows.start, rows.stop), values):
+            self.file.seek((row * width + cols.start) * self.per_pixel * 8)
+            self.file.write(line.data)
         axes = tuple(range(values.ndim - 1))
         if values.size:
             self.low = np.minimum(self.low, values.min(axis=axes))
@@ -234,13 +243,16 @@ class Scratch:
         """``encode(values)`` of every pixel (uint8 of the scratch's shape), a block of rows
         at a time."""
         out = np.empty(self.shape, np.uint8)
+        row_values = self.shape[1] * self.per_pixel
         for start in range(0, self.shape[0], _QUANTISED_ROWS):
             rows = slice(start, min(start + _QUANTISED_ROWS, self.shape[0]))
-            out[rows] = encode(np.asarray(self.values[rows]))
+            self.file.seek(start * row_values * 8)
+            block = np.fromfile(self.file, np.float64, (rows.stop - start) * row_values)
+            out[rows] = encode(block.reshape((rows.stop - start,) + self.shape[1:]))
         return out
 
     def __exit__(self, *exc) -> None:
-        del self.values
+        self.file.close()
         shutil.rmtree(self.folder, ignore_errors=True)
         try:
             self.work.rmdir()       # the work folder goes too when nothing else is in it
