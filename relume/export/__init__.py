@@ -100,45 +100,37 @@ def check_memory(model, resolution: int, path: Path, to: str = "openlime",
     """Refuse an export whose samples would not fit in memory, before any work: the node
     values and the samples they are fitted from, ``2 resolution^2`` float32 images. A model
     fitted tile by tile is exported a tile at a time (:mod:`relume.export.tiles`): then one
-    tile's samples, the 8-bit result of the whole image and, for ``openlime``, its normals
-    (the disk for the scratch file of coefficients is checked too)."""
-    from relume.memory import GIB, available_bytes, field_bytes
-
-    h, w, _ = model.shape
-    if is_tiled(model):
-        _check_tiled_resources(model, resolution, path, to, planes)
-        return
-    need = field_bytes(2 * resolution ** 2, h, w, 3)
-    available = available_bytes()
-    if available is not None and need > available:
-        raise OptionError(
-            f"{path}: exporting {w}x{h} pixels at --resolution {resolution} needs about "
-            f"{need / GIB:.1f} GiB of memory ({2 * resolution ** 2} float32 images) but "
-            f"{available / GIB:.1f} GiB are available; use a smaller --resolution, or load a "
-            "part of the capture with --crop X,Y,W,H or --scale 0.5")
-
-
-def _check_tiled_resources(model, resolution: int, path: Path, to: str, planes: int) -> None:
-    """:func:`check_memory` of a model exported a tile at a time, and its scratch disk."""
+    tile's samples and the 8-bit result of the whole image (for ``openlime`` its ``planes``
+    and normals), and the disk for the scratch file of coefficients."""
     from relume.export import legacy
     from relume.memory import GIB, available_bytes, field_bytes
     from relume.outputs import check_free_space, work_folder
 
     h, w, _ = model.shape
-    side = max(max(t.core[0].stop - t.core[0].start, t.core[1].stop - t.core[1].start)
-               for t in model.tiles)
-    per_pixel = {"openlime": planes + 12, "ptm": 9, "rti": 3 * legacy.HSH_ORDER ** 2}[to]
-    need = field_bytes(2 * resolution ** 2, side, side, 3) + h * w * per_pixel
+    images = 2 * resolution ** 2
+    if is_tiled(model):
+        side = max(max(t.core[0].stop - t.core[0].start, t.core[1].stop - t.core[1].start)
+                   for t in model.tiles)
+        per_pixel = {"openlime": planes + 12, "ptm": 9, "rti": 3 * legacy.HSH_ORDER ** 2}[to]
+        need = field_bytes(images, side, side, 3) + h * w * per_pixel
+        how, what = "a tile at a time ", f"a {side}-px tile's {images} float32 samples and " \
+            "the 8-bit result"
+        fix = "use a smaller --resolution"
+    else:
+        need = field_bytes(images, h, w, 3)
+        how, what = "", f"{images} float32 images"
+        fix = ("use a smaller --resolution, or load a part of the capture with --crop "
+               "X,Y,W,H or --scale 0.5")
     available = available_bytes()
     if available is not None and need > available:
         raise OptionError(
-            f"{path}: exporting {w}x{h} pixels a tile at a time at resolution {resolution} "
-            f"needs about {need / GIB:.1f} GiB of memory (a {side}-px tile's "
-            f"{2 * resolution ** 2} float32 samples and the 8-bit result) but "
-            f"{available / GIB:.1f} GiB are available; use a smaller --resolution")
-    check_free_space(work_folder(path), scratch_bytes(model, to, planes),
-                     "the float64 coefficients of every pixel, a scratch file removed "
-                     "afterwards")
+            f"{path}: exporting {w}x{h} pixels {how}at --resolution {resolution} needs about "
+            f"{need / GIB:.1f} GiB of memory ({what}) but {available / GIB:.1f} GiB are "
+            f"available; {fix}")
+    if is_tiled(model):
+        check_free_space(work_folder(path), scratch_bytes(model, to, planes),
+                         "the float64 coefficients of every pixel, a scratch file removed "
+                         "afterwards")
 
 
 def _manifest(model, to: str, config: Config, extra: dict) -> str:
