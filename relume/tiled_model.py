@@ -23,8 +23,10 @@ needs them, when the model mixes in no other predictor) and kept in a small
 least-recently-used cache (``execution.cache_tiles``); a model of more tiles than that renders
 its tiles on the executor, each worker reading one at a time. The cache never changes a
 result. A caller that needs many directions renders tile-major
-(:meth:`TiledSuperresModel.map_tiles`): the export's node values read each tile once for all
-their directions (a 4-tile 256x64 model's viewer export went from 52.6 s to 4.5 s).
+(:meth:`TiledSuperresModel.map_tiles`, or :meth:`TiledSuperresModel.iter_tiles` to keep only
+a reduction of each tile): the export's node values read each tile once for all their
+directions (a 4-tile 256x64 model's viewer export went from 52.6 s to 4.5 s), and the export
+keeps only each tile's coefficients (:mod:`relume.export.tiles`).
 """
 
 from __future__ import annotations
