@@ -204,6 +204,8 @@ def read_tile_model(folder: Path, tile: Tile, config: Config | None = None,
     model.origin = tile.origin
     if config is not None and config.method_dict() != stored.method_dict():
         model = model.with_config(config)
+    elif config is not None:
+        model.config = config      # its execution section (e.g. cache_images): no result byte
     return model
 
 

@@ -330,6 +330,17 @@ def test_a_tile_by_tile_stage_logs_every_tile_it_did(model_folder, capsys,
     assert "normals: 4/4 tile done" in capsys.readouterr().err
 
 
+def test_a_tile_model_runs_under_the_execution_settings_it_was_loaded_with(model_folder
+                                                                           ) -> None:
+    """``execution`` changes no result byte, so a tile's model takes the loading
+    configuration's (here the cache of synthesised images) without any refit."""
+    model = load_model(model_folder, executor=SerialExecutor())
+    small = model.with_config(model.config.with_overrides({"execution.cache_images": 3}))
+    assert model.tile_model(0).cache_size == 256 and small.tile_model(0).cache_size == 3
+    assert small.tile_model(0).maps is not None
+    np.testing.assert_array_equal(small.render(QUERY), model.render(QUERY))
+
+
 def test_a_tiled_export_checks_a_tiles_memory_and_the_scratch_disk(model_folder, tmp_path,
                                                                    monkeypatch) -> None:
     """The memory check of a tiled model's export counts one tile's samples and the 8-bit
