@@ -34,7 +34,8 @@ import numpy as np
 from relume.config import Config
 from relume.errors import OptionError
 from relume.export.sampling import node_fitter, node_values
-from relume.export.tiles import is_tiled, scratch_bytes, tiled_planes, tiled_hsh, tiled_ptm
+from relume.export.tiles import (coefficients_per_pixel, is_tiled, scratch_bytes, tiled_hsh,
+                                 tiled_planes, tiled_ptm)
 
 __all__ = ["ExportReport", "FORMATS", "check_memory", "export", "export_size", "load_export",
            "model_lights"]
@@ -102,7 +103,6 @@ def check_memory(model, resolution: int, path: Path, to: str = "openlime",
     fitted tile by tile is exported a tile at a time (:mod:`relume.export.tiles`): then one
     tile's samples and the 8-bit result of the whole image (for ``openlime`` its ``planes``
     and normals), and the disk for the scratch file of coefficients."""
-    from relume.export import legacy
     from relume.memory import GIB, available_bytes, field_bytes
     from relume.outputs import check_free_space, work_folder
 
@@ -111,7 +111,8 @@ def check_memory(model, resolution: int, path: Path, to: str = "openlime",
     if is_tiled(model):
         side = max(max(t.core[0].stop - t.core[0].start, t.core[1].stop - t.core[1].start)
                    for t in model.tiles)
-        per_pixel = {"openlime": planes + 12, "ptm": 9, "rti": 3 * legacy.HSH_ORDER ** 2}[to]
+        # the result's bytes, and beside them the openlime normals (float32) or the PTM's RGB
+        per_pixel = coefficients_per_pixel(to, planes) + {"openlime": 12, "ptm": 3}.get(to, 0)
         need = field_bytes(images, side, side, 3) + h * w * per_pixel
         how, what = "a tile at a time ", f"a {side}-px tile's {images} float32 samples and " \
             "the 8-bit result"
@@ -259,9 +260,9 @@ def _export_file(model, to: str, path: Path, config: Config, overwrite: bool,
                           f"{SUFFIXES[to]} (e.g. -o out/object{SUFFIXES[to]})")
     check_output(path, overwrite, what="file")
     check_memory(model, config.export.fit_resolution, path, to)
-    start = time.perf_counter()
     if is_tiled(model):
         return _export_file_tiled(model, to, path, config, progress)
+    start = time.perf_counter()
     # PTM and HSH are least-squares fits of their own bases: to point samples of the model
     where, samples = node_values(model, config.export.fit_resolution, model_lights(model),
                                  fit="sample", progress=progress)

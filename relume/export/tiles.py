@@ -42,7 +42,7 @@ from relume.export.openlime import (PixelMoments, PlaneFit, _fit_coefficients, _
                                     coefficient_bytes, coefficient_quantisation, pca_stride)
 from relume.field import window_length
 
-__all__ = ["is_tiled", "scratch_bytes", "tiled_hsh", "tiled_planes", "tiled_ptm"]
+__all__ = ["coefficients_per_pixel", "is_tiled", "scratch_bytes", "tiled_hsh", "tiled_planes", "tiled_ptm"]
 
 #: The folder of the scratch file in the export's work folder.
 SCRATCH = "scratch"
@@ -55,12 +55,17 @@ def is_tiled(model) -> bool:
     return hasattr(model, "iter_tiles")
 
 
+def coefficients_per_pixel(to: str, planes: int) -> int:
+    """The coefficients a pixel of an export ``to`` a format has: the ``openlime`` planes, the
+    PTM's 6 luminance terms, the HSH's terms of each colour."""
+    return {"openlime": planes, "ptm": 6, "rti": 3 * HSH_ORDER ** 2}[to]
+
+
 def scratch_bytes(model, to: str, planes: int) -> int:
     """Disk the scratch file of exporting ``model`` ``to`` a format needs (float64
     coefficients of every pixel)."""
     h, w, _ = model.shape
-    per_pixel = {"openlime": planes, "ptm": 6, "rti": 3 * HSH_ORDER ** 2}[to]
-    return h * w * per_pixel * 8
+    return h * w * coefficients_per_pixel(to, planes) * 8
 
 
 # --------------------------------------------------------------------------------------------
