@@ -45,6 +45,16 @@ up-wind scheme; time stepping is explicit Euler. Implementation choices, each me
   the one after 2000 in no pixel, after 100 steps in at most 0.09 % of the pixels where the
   maps differ, and the level sets take 40 % less time. 150 steps of ``dt = 1`` move a front
   by 75-150 px.
+* On real captures neither rule stops a blend before the cap: on an interior 512-px tile
+  of the 1 MP analytic capture (a 768-px shadow window, 60 lights) every one of its 219
+  blends ran 150 steps. Our addition, ``settle_steps`` (10): every 10 steps the re-quantised
+  meeting image is compared with the one 10 steps before, and the evolution stops when no
+  pixel changed. The blend is what it would be at 150 steps but for pixels whose meeting
+  value crosses 0.5 again later: 23 pixels over 73 of those blends, which took 25 % fewer
+  steps and 16 % less time (the fronts of far-moving shadows still move after 100 steps:
+  their meeting images last changed after 111 steps at the median); on the tests' discs
+  the blends are the same in a third to a fifth of the steps. ``settle_steps = 0`` is
+  METHOD.md's rule alone (docs/decisions.md, "level-set settling").
 * Only the bounding box of the differing pixels, plus the smoothing support, is evolved,
   and within it only the pixels where the smoothed maps differ are visited (elsewhere
   both time derivatives are zero for ever): the same numbers as a sweep of the whole box, in
@@ -101,6 +111,8 @@ class BlendInfo:
     mean_difference : final mean ``|u - v|`` over the evolved (initially differing) pixels.
     converged : ``mean_difference < tolerance``.
     stalled : stopped because ``mean |u - v|`` stopped decreasing (before reaching tolerance).
+    settled : stopped because the re-quantised meeting image had not changed for
+        ``settle_steps`` steps (before reaching tolerance or the step limit).
     vanished : some shadow component shrank below ``shrink_limit`` of its expected area (paper
         section 7.1: too little overlap between the two shadows).
     warning : human-readable description of the vanished components, or None.
@@ -115,6 +127,7 @@ class BlendInfo:
     mean_difference: float = 0.0
     converged: bool = True
     stalled: bool = False
+    settled: bool = False
     vanished: bool = False
     warning: str | None = None
     area_i: int = 0
@@ -155,12 +168,17 @@ def _moving_pixels(u, v):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease):  # pragma: no cover
+def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease,
+            settle_steps=0):  # pragma: no cover
     """Explicit Euler steps of ``u_t = |grad u| (v - u)``, ``v_t = |grad v| (u - v)`` (central
     differences, replicated border) until ``mean |u - v|`` over ``active`` pixels is below
-    ``tolerance`` or stops decreasing. Both images are updated from the same old values
-    (symmetric). Returns the evolved ``u``, ``v``, the number of steps and the per-step history
-    of ``mean |u - v|`` (entry 0 = initial).
+    ``tolerance`` or stops decreasing, or (``settle_steps`` > 0) the re-quantised meeting
+    image ``(u + v) / 2 >= 0.5`` is in every pixel what it was ``settle_steps`` steps before
+    (compared every ``settle_steps`` steps: a check in every step made each step a third
+    slower).
+    Both images are updated from the same old values (symmetric). Returns the evolved ``u``,
+    ``v``, the number of steps and the per-step history of ``mean |u - v|`` (entry 0 =
+    initial).
 
     Only the pixels where ``u != v`` at the start are visited (:func:`_moving_pixels`): where
     the two images agree both time derivatives are zero, so such a pixel never changes and
@@ -182,6 +200,10 @@ def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease):  # pragm
     counted = active.ravel()
     uf, vf = u.ravel(), v.ravel()
     u_next, v_next = uf.copy(), vf.copy()
+    # the blend's re-quantised pixel: (u + v) / 2 >= 0.5 in float32 is u + v >= 1
+    meeting = np.empty(where.shape[0], np.bool_)
+    for k in range(where.shape[0]):
+        meeting[k] = uf[where[k, 0]] + vf[where[k, 0]] >= 1.0
     steps = 0
     for it in range(max_iterations):
         total = 0.0
@@ -209,7 +231,22 @@ def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease):  # pragm
             break
         if history[steps] > history[steps - 1] * (1.0 - min_decrease):
             break
+        if settle_steps > 0 and steps % settle_steps == 0 and _settled(uf, vf, where, meeting):
+            break
     return uf.reshape(h, w), vf.reshape(h, w), steps, history[:steps + 1]
+
+
+@njit(cache=True, nogil=True)
+def _settled(uf, vf, where, meeting):  # pragma: no cover - numba
+    """Whether the re-quantised meeting image of the moving pixels ``where`` equals
+    ``meeting``, which is then updated to it."""
+    same = True
+    for k in range(where.shape[0]):
+        meets = uf[where[k, 0]] + vf[where[k, 0]] >= 1.0
+        if meets != meeting[k]:
+            meeting[k] = meets
+            same = False
+    return same
 
 
 def max_gradient(a: np.ndarray) -> float:
@@ -239,7 +276,8 @@ def stable_dt(u: np.ndarray, v: np.ndarray, dt: float = _BLEND.dt,
 def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = _BLEND.dt,
            tolerance: float = _BLEND.tolerance, max_iterations: int = _BLEND.max_iterations,
            min_decrease: float = _BLEND.min_decrease,
-           active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+           active: np.ndarray | None = None, settle_steps: int = _BLEND.settle_steps
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Whitaker's coupled level-set evolution with central differences (paper section 5.2).
 
     Parameters
@@ -251,6 +289,9 @@ def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = _BLEND.dt,
     min_decrease : stop when the mean ``|u - v|`` decreases by less than this relative amount
         in one step (it stopped decreasing; default 1e-5).
     active : (H, W) bool pixels over which the mean is taken; default where ``u0 != v0``.
+    settle_steps : stop when the re-quantised meeting image ``(u + v) / 2 >= 0.5`` has not
+        changed in any pixel for this many steps (default 10; 0 never stops so; our
+        addition, see the module docstring).
 
     Returns
     -------
@@ -265,7 +306,8 @@ def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = _BLEND.dt,
         active = u != v
     dt = stable_dt(u, v, dt)
     u, v, _, history = _evolve(u, v, np.ascontiguousarray(active), np.float32(dt),
-                               float(tolerance), int(max_iterations), float(min_decrease))
+                               float(tolerance), int(max_iterations), float(min_decrease),
+                               int(settle_steps))
     return u, v, history
 
 
@@ -374,7 +416,8 @@ def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
                       min_decrease: float = _BLEND.min_decrease,
                       shrink_limit: float = _BLEND.shrink_limit,
                       min_component_area: int = _BLEND.min_component_area,
-                      keep_agreement: bool = _BLEND.keep_agreement, return_info: bool = False):
+                      keep_agreement: bool = _BLEND.keep_agreement,
+                      settle_steps: int = _BLEND.settle_steps, return_info: bool = False):
     """The shadow map half way between two neighbouring light directions (paper section 5.2).
 
     Smooths both binary lit masks (``u(0) = G * S_i``, ``v(0) = G * S_j``), evolves them towards
@@ -400,6 +443,9 @@ def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
     min_component_area : smaller shadow components (mean input area, pixels) are not reported.
     keep_agreement : where ``lit_i == lit_j`` keep that value (default True); False takes the
         re-quantised meeting image wherever the smoothed inputs differ.
+    settle_steps : stop once the re-quantised meeting image has not changed in any pixel for
+        this many steps (default 10; 0: only ``tolerance``, ``min_decrease`` and
+        ``max_iterations`` stop it, METHOD.md's rule).
     return_info : also return a :class:`BlendInfo`.
 
     Returns
@@ -422,7 +468,7 @@ def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
         active = u0 != v0
         info.dt = stable_dt(u0, v0, dt)
         u, v, history = evolve(u0, v0, info.dt, tolerance, max_iterations, min_decrease,
-                               active)
+                               active, settle_steps)
         blend = 0.5 * (u + v) >= 0.5
         window = out[t:b, l:r]
         if keep_agreement:
@@ -433,7 +479,9 @@ def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
         info.iterations = len(history) - 1
         info.mean_difference = float(history[-1])
         info.converged = bool(history[-1] < tolerance)
-        info.stalled = (not info.converged) and info.iterations < max_iterations
+        stopped_early = (not info.converged) and info.iterations < max_iterations
+        info.stalled = stopped_early and bool(history[-1] > history[-2] * (1.0 - min_decrease))
+        info.settled = stopped_early and not info.stalled
         info.box = box
     if return_info:
         shadow_i, shadow_j, shadow_k = ~lit_i, ~lit_j, ~out

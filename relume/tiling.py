@@ -394,13 +394,17 @@ def fit_tile(tile: Tile, inputs: dict):
                              inputs["metadata"])
     serial, seconds = SerialExecutor(), {}
     start = time.perf_counter()
+    ring = ring_shadow_maps(tile, inputs, config, field.full_sphere)
+    seconds["maps"] = time.perf_counter() - start
+    start = time.perf_counter()
     seg = segment_field(field, config, executor=serial, context=inputs["context"].crop(rows, cols))
     seconds["segmentation"] = time.perf_counter() - start
     start = time.perf_counter()
-    window = shadow_window(tile, inputs, seg.lit, config, field.full_sphere)
+    window = window_with_crop_maps(ring, seg.lit)
+    del ring
     maps = upsample_segmentation(field, seg, config, executor=serial, release_highlights=True,
                                  shadow_window=window)
-    seconds["maps"] = time.perf_counter() - start
+    seconds["maps"] += time.perf_counter() - start
     start = time.perf_counter()
     mixer = fit_superres_mixer(field, config)
     model = SuperresModel(config, serial).set_fitted(field, seg.diffuse, maps,
@@ -415,8 +419,8 @@ def shadow_window(tile: Tile, inputs: dict, lit: np.ndarray, config: Config,
     """The :class:`relume.upsampling.ShadowWindow` of one tile: its crop's shadow maps ``lit``
     inside the ring of ``config.tiling.shadow_halo`` pixels around the crop (clipped to the
     image), the ring labelled from the capture's images and the whole image's highlight masks
-    (:func:`relume.segmentation.unfilled_shadow_maps`). None when the halo is 0 or the crop
-    is the whole image.
+    (:func:`ring_shadow_maps`, then :func:`window_with_crop_maps`). None when the halo is 0
+    or the crop is the whole image.
 
     Why: a level-set blend moves a shadow's boundary half way to where the other light puts
     it, so a pixel's blended label depends on boundaries as far away as the shadow moves
@@ -426,8 +430,31 @@ def shadow_window(tile: Tile, inputs: dict, lit: np.ndarray, config: Config,
     16-px band along their borders, 57.0 dB with a 64- or 128-px ring (``benchmarks/scale.py``,
     row ``tiled-vs-untiled-1mp``). Labelling the ring from the images instead of the untiled
     run's maps changed that by less than 0.01 dB. Paper section 5.2 on a spatial tile."""
+    return window_with_crop_maps(ring_shadow_maps(tile, inputs, config, full_sphere), lit)
+
+
+@dataclass
+class RingMaps:
+    """Shadow maps over a tile's shadow window (:func:`ring_shadow_maps`), the crop at row
+    ``top``, column ``left`` of it."""
+
+    lit: np.ndarray     # (n, H_w, W_w) bool
+    top: int
+    left: int
+
+
+def ring_shadow_maps(tile: Tile, inputs: dict, config: Config,
+                     full_sphere: bool = False) -> RingMaps | None:
+    """The shadow maps over the window of ``config.tiling.shadow_halo`` pixels around a tile's
+    crop (clipped to the image), labelled from the capture's images ``inputs["images"]`` and
+    the whole image's highlight masks (:func:`relume.segmentation.unfilled_shadow_maps`);
+    None when the halo is 0 or the crop is the whole image.
+
+    They depend on neither the tile's segmentation nor its maps, so a tile labels them before
+    it segments: the window's luminance stack (60 lights over a 768-px window: 0.14 GB) then
+    never coexists with the segmentation's ``D`` and ``H``, which put a tile's peak 0.24 GiB
+    higher (docs/decisions.md, "spatial tiles")."""
     from relume.segmentation import unfilled_shadow_maps
-    from relume.upsampling import ShadowWindow
 
     ring = config.tiling.shadow_halo
     height, width = inputs["images"].shape[1:3]
@@ -436,12 +463,22 @@ def shadow_window(tile: Tile, inputs: dict, lit: np.ndarray, config: Config,
     window_cols = slice(max(cols.start - ring, 0), min(cols.stop + ring, width))
     if ring == 0 or (window_rows, window_cols) == (rows, cols):
         return None
-    window = unfilled_shadow_maps(_Window(inputs["images"], window_rows, window_cols),
-                                  inputs["context"].masks[:, window_rows, window_cols],
-                                  inputs["directions"], full_sphere, config)
-    top, left = rows.start - window_rows.start, cols.start - window_cols.start
-    window[:, top:top + lit.shape[1], left:left + lit.shape[2]] = lit
-    return ShadowWindow.of(window, top, left)
+    lit = unfilled_shadow_maps(_Window(inputs["images"], window_rows, window_cols),
+                               inputs["context"].masks[:, window_rows, window_cols],
+                               inputs["directions"], full_sphere, config)
+    return RingMaps(lit, rows.start - window_rows.start, cols.start - window_cols.start)
+
+
+def window_with_crop_maps(ring: RingMaps | None, lit: np.ndarray):
+    """The :class:`relume.upsampling.ShadowWindow` of ``ring`` with the crop's own shadow maps
+    ``lit`` (n, H, W) inside it (None without a ring)."""
+    from relume.upsampling import ShadowWindow
+
+    if ring is None:
+        return None
+    window = ring.lit
+    window[:, ring.top:ring.top + lit.shape[1], ring.left:ring.left + lit.shape[2]] = lit
+    return ShadowWindow.of(window, ring.top, ring.left)
 
 
 class _Window:

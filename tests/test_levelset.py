@@ -51,7 +51,12 @@ def test_translated_shadow_lands_half_way(frac, ry):
     out, info = blend_shadow_maps(~si, ~sj, return_info=True)
     ls = iou(~out, sm)
     binary, smooth = crossfades(si, sj, sm)
-    assert info.converged and not info.vanished
+    assert info.settled and not info.vanished
+    # METHOD.md's stopping rule alone converges to the same blend, in 3-5x the steps
+    unsettled, reference = blend_shadow_maps(~si, ~sj, return_info=True, settle_steps=0)
+    assert reference.converged and not reference.settled
+    assert info.iterations < reference.iterations / 2
+    np.testing.assert_array_equal(out, unsettled)
     assert ls >= 0.85
     assert ls >= binary + 0.1               # the binary cross-fade is never half way
     assert ls >= smooth - 0.005             # never worse than the smoothed cross-fade ...
@@ -142,12 +147,32 @@ def test_symmetric():
 def test_convergence_and_stall_flags():
     si, sj, _ = moved_disc(0.3)
     u0, v0 = smooth_mask(~si), smooth_mask(~sj)
-    _, _, history = evolve(u0, v0)
+    _, _, history = evolve(u0, v0, settle_steps=0)
     assert np.all(np.diff(history) < 0) and history[-1] < 1e-3
     _, info = blend_shadow_maps(~si, ~sj, min_decrease=0.5, return_info=True)
-    assert info.stalled and not info.converged
+    assert info.stalled and not info.converged and not info.settled
     _, info = blend_shadow_maps(~si, ~sj, max_iterations=5, return_info=True)
     assert info.iterations == 5 and not info.converged and not info.stalled
+    assert not info.settled
+
+
+def test_a_blend_stops_once_its_meeting_image_has_settled():
+    """``settle_steps``: the evolution stops at the first multiple of ``settle_steps`` at which
+    the re-quantised meeting image is what it was ``settle_steps`` steps before, where the
+    tolerance is out of reach; the blend is the one of the full evolution."""
+    si, sj, _ = moved_disc(0.3)
+    unreachable = dict(tolerance=1e-12, min_decrease=0.0, max_iterations=400)
+    full, long = blend_shadow_maps(~si, ~sj, return_info=True, settle_steps=0, **unreachable)
+    assert long.iterations == 400 and not (long.converged or long.stalled or long.settled)
+    for settle in (5, 10, 20):
+        out, info = blend_shadow_maps(~si, ~sj, return_info=True, settle_steps=settle,
+                                      **unreachable)
+        assert info.settled and not info.stalled and not info.converged
+        assert info.iterations % settle == 0 and info.iterations < 150
+        np.testing.assert_array_equal(out, full)
+    u0, v0 = smooth_mask(~si), smooth_mask(~sj)
+    steps = [len(evolve(u0, v0, settle_steps=s, **unreachable)[2]) - 1 for s in (10, 0)]
+    assert steps[0] < steps[1] == 400
 
 
 def test_time_step_stability():
@@ -198,7 +223,7 @@ def test_rendered_cast_shadows_at_the_midpoint_direction():
     truth = ~lit_k & plane
     ls = iou(~out & plane, truth)
     binary = max(iou(~(lit_i | lit_j) & plane, truth), iou(~(lit_i & lit_j) & plane, truth))
-    assert info.converged and not info.vanished
+    assert (info.converged or info.settled) and not info.vanished
     assert ls >= 0.85 and ls >= binary + 0.05
 
 
