@@ -30,36 +30,49 @@ _SEG, _FILL, _SHADOWS = DEFAULTS.segmentation, DEFAULTS.hole_filling, DEFAULTS.s
 
 
 def reference_image(images: np.ndarray, quantile: float = _SEG.reference_quantile,
-                    rows_per_chunk: int = 64, cols_per_chunk: int | None = None) -> np.ndarray:
+                    rows_per_chunk: int = 64, cols_per_chunk: int | None = None,
+                    executor=None) -> np.ndarray:
     """The reference image ``P`` of paper section 4: per pixel, the luminance at rank
     ``round(quantile * (n - 1))`` of its sorted luminances over all lights (METHOD.md).
 
     Computed in blocks of ``rows_per_chunk`` image rows (and ``cols_per_chunk`` columns, the
-    whole width when None) with a partial sort, so memory stays at one block of luminances,
-    never a sorted copy of the field.
+    whole width when None) with a partial sort, so memory stays at one block of luminances
+    per worker, never a sorted copy of the field.
 
     Parameters
     ----------
     images : (n, H, W, C) linear images (an array or any array-like indexable by rows and
         columns, e.g. a zarr array: blocks of its chunks' size decode each chunk once).
     quantile : rank quantile in [0, 1]; 0.9 is the paper's choice (230 of 256).
+    rows_per_chunk, cols_per_chunk : the block size.
+    executor : :class:`relume.executor.Executor` the blocks are the tasks of (one after the
+        other in this process when None; the same values either way).
 
     Returns
     -------
     (H, W) float32 luminance image.
     """
+    from relume.executor import SerialExecutor
+
     if not 0.0 <= quantile <= 1.0:
         raise ValueError(f"quantile must be in [0, 1], got {quantile}")
     n, height, width = images.shape[:3]
-    rank = int(round(quantile * (n - 1)))
     cols = width if cols_per_chunk is None else cols_per_chunk
+    blocks = [(slice(top, top + rows_per_chunk), slice(left, left + cols))
+              for top in range(0, height, rows_per_chunk) for left in range(0, width, cols)]
+    inputs = dict(images=images, rank=int(round(quantile * (n - 1))))
     out = np.empty((height, width), dtype=np.float32)
-    for top in range(0, height, rows_per_chunk):
-        rows = slice(top, top + rows_per_chunk)
-        for left in range(0, width, cols):
-            block = luminance(np.asarray(images[:, rows, left:left + cols]))
-            out[rows, left:left + cols] = np.partition(block, rank, axis=0)[rank]
+    results = (executor or SerialExecutor()).map(_reference_block, blocks, inputs, 1)
+    for block, value in zip(blocks, results):
+        out[block] = value
     return out
+
+
+def _reference_block(block: tuple[slice, slice], inputs: dict) -> np.ndarray:
+    """:func:`reference_image` over one block of pixels (a task of the executor)."""
+    rows, cols = block
+    luminances = luminance(np.asarray(inputs["images"][:, rows, cols]))
+    return np.partition(luminances, inputs["rank"], axis=0)[inputs["rank"]]
 
 
 def _reading_block(images) -> tuple[int, int | None]:
@@ -97,6 +110,10 @@ def _drop_large_components(mask: np.ndarray, largest: float, join: int = 0) -> n
     return mask & ~np.isin(labels, too_large)
 
 
+#: Share of an image a highlight mask may cover before :func:`highlight_masks` warns.
+_MASK_WARN_FRACTION = 0.2
+
+
 def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
                     f_highlight: float = _SEG.f_highlight,
                     p_floor: float = _SEG.highlight_p_floor,
@@ -104,7 +121,7 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
                     saturation: float | None = _SEG.saturation,
                     max_area: float | None = _SEG.max_highlight_area,
                     max_area_join: int = _SEG.max_area_join,
-                    warn_fraction: float = 0.2) -> np.ndarray:
+                    warn_fraction: float = _MASK_WARN_FRACTION) -> np.ndarray:
     """Highlight masks ``M_high`` of paper section 4.1 (METHOD.md, "Segmentation").
 
     A pixel of image ``i`` is a highlight when ``lum(R[i]) > f_highlight * max(P, p_floor)``, or
@@ -158,12 +175,17 @@ def highlight_masks(images: np.ndarray, reference: np.ndarray | None = None,
         out[i] = _box_dilate(mask, int(dilation))
         if max_area is not None:
             out[i] = _drop_large_components(out[i], max_area * height * width, max_area_join)
-        share = out[i].mean()
-        if share > warn_fraction:
-            warnings.warn(f"highlight mask of image {i} covers {100 * share:.0f}% of the image "
-                          f"(> {100 * warn_fraction:.0f}%): hole filling will invent most of it; "
-                          "check the exposure or raise f_highlight", stacklevel=2)
+        _warn_if_mostly_masked(out[i], i, warn_fraction)
     return out
+
+
+def _warn_if_mostly_masked(mask: np.ndarray, index: int, warn_fraction: float) -> None:
+    """Warn (naming image ``index``) when ``mask`` covers more than ``warn_fraction``."""
+    share = mask.mean()
+    if share > warn_fraction:
+        warnings.warn(f"highlight mask of image {index} covers {100 * share:.0f}% of the image "
+                      f"(> {100 * warn_fraction:.0f}%): hole filling will invent most of it; "
+                      "check the exposure or raise f_highlight", stacklevel=3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -725,38 +747,55 @@ class SegmentationContext:
 
 
 def whole_image_context(images, directions: np.ndarray, config=None, full_sphere: bool = False,
-                        masks_out=None, progress: bool = False) -> SegmentationContext:
-    """:class:`SegmentationContext` of a whole capture, one image in memory at a time: the
-    reference ``P`` in strips, the highlight masks image by image (written into ``masks_out``,
-    an (n, H, W) bool array-like such as a zarr array; default a new array), the exemplar
-    choice and the known-pixel variances (paper 4.1 with METHOD.md; issue 14).
+                        masks_out=None, progress: bool = False,
+                        executor=None) -> SegmentationContext:
+    """:class:`SegmentationContext` of a whole capture, one image in memory at a time per
+    worker: the reference ``P`` in blocks, the highlight masks image by image (written into
+    ``masks_out``, an (n, H, W) bool array-like such as a zarr array; default a new array),
+    the exemplar choice and the known-pixel variances (paper 4.1 with METHOD.md; issue 14).
 
-    ``images`` is (n, H, W, C), an array or a lazy array-like (a zarr array).
+    ``images`` is (n, H, W, C), an array or a lazy array-like (a zarr array). The blocks of
+    ``P`` and the images' masks are the tasks of ``executor`` (:mod:`relume.executor`; one
+    after the other in this process when None): the same context either way, and a warning
+    names the image whose mask covers most of it as without one.
     """
-    from relume.inpaint import known_pixel_variance
+    from relume.executor import SerialExecutor, counted
     from relume.progress import progress as progress_of
 
     config = config or DEFAULTS
+    executor = executor or SerialExecutor()
     seg, fill = config.segmentation, config.hole_filling
     n, height, width = images.shape[:3]
     rows, cols = _reading_block(images)
     reference = reference_image(images, seg.reference_quantile, rows_per_chunk=rows,
-                                cols_per_chunk=cols)
+                                cols_per_chunk=cols, executor=executor)
     masks = np.empty((n, height, width), bool) if masks_out is None else masks_out
     variances = np.zeros(n)
+    inputs = dict(images=images, reference=reference, options=seg.mask_options())
     bar = progress_of(total=n, desc="highlight masks", unit="img", enabled=progress)
     try:
-        for i in range(n):
-            image = np.asarray(images[i], dtype=np.float32)
-            mask = highlight_masks(image[None], reference, **seg.mask_options())[0]
+        results = executor.map(_highlight_mask_task, list(range(n)), inputs, 1)
+        for i, (mask, variance) in enumerate(counted(results, bar)):
             masks[i] = mask
-            variances[i] = known_pixel_variance(image, mask)
-            bar.update()
+            variances[i] = variance
+            _warn_if_mostly_masked(mask, i, _MASK_WARN_FRACTION)
     finally:
         bar.close()
     exemplars = exemplar_neighbours(directions, _ImageByImage(masks), fill.exemplar_images,
                                     fill.exemplar_candidates)
     return SegmentationContext(masks, exemplars, variances, height * width)
+
+
+def _highlight_mask_task(index: int, inputs: dict) -> tuple[np.ndarray, float]:
+    """Image ``index``'s highlight mask over the whole image and its known-pixel variance (a
+    task of the executor; the caller warns about a mask that covers most of the image, so
+    that the warning reaches the user from a worker process too)."""
+    from relume.inpaint import known_pixel_variance
+
+    image = np.asarray(inputs["images"][index], dtype=np.float32)
+    mask = highlight_masks(image[None], inputs["reference"], warn_fraction=1.0,
+                           **inputs["options"])[0]
+    return mask, float(known_pixel_variance(image, mask))
 
 
 def whole_image_fills(images, context: SegmentationContext, fills_out, config=None,

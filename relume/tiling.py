@@ -246,7 +246,7 @@ def context_stage(field, work, config: Config, progress: bool, executor: Executo
     masks = zarr.create_array(str(path), shape=(n, height, width), dtype=bool,
                               chunks=(1, min(side, height), min(side, width)), overwrite=True)
     context = whole_image_context(field.images, field.directions, config, field.full_sphere,
-                                  masks_out=masks, progress=progress)
+                                  masks_out=masks, progress=progress, executor=executor)
     if config.tiling.whole_image_fill:
         context = _fill_stage(field, work, context, config, executor, progress)
     filled = None if context.filled is None else context.filled.tolist()

@@ -29,7 +29,9 @@ __all__ = ["METHOD_VERSION", "WorkFolder", "config_hash", "field_hash", "file_ha
 #: folder's files), so that ``--resume`` refuses a work folder of the old code.
 #: 2: counter-based random numbers (issue 10), the configuration in sections.
 #: 3: the superres images mixed with model-guided interpolation and RBF (issue 13).
-METHOD_VERSION = 3
+#: 4: level-set blends stop once their meeting image has settled (``level_sets.settle_steps``,
+#: issue 14): a configuration written before reads with the new default.
+METHOD_VERSION = 4
 
 
 def field_hash(field: ReflectanceField) -> str:

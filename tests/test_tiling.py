@@ -192,6 +192,30 @@ def test_whole_image_fills_give_every_tile_the_untiled_highlight_free_images(wid
     assert differ_alone > 0
 
 
+def test_the_whole_image_context_on_worker_processes_is_the_serial_one(wide_field) -> None:
+    """The reference image's blocks and the images' masks run as tasks of an executor: the
+    same masks, variances and exemplars, and a warning about a mask that covers most of its
+    image names that image, from a worker process too."""
+    from relume.segmentation import reference_image
+
+    config = tiled_config(64, **{"segmentation.max_highlight_area": None})
+    images = wide_field.images.copy()
+    images[7] *= 40.0           # image 7 all highlight
+    with pytest.warns(UserWarning, match="highlight mask of image 7 covers"):
+        serial = whole_image_context(images, wide_field.directions, config)
+    with pytest.warns(UserWarning, match="highlight mask of image 7 covers"):
+        with ProcessExecutor(2) as executor:
+            parallel = whole_image_context(images, wide_field.directions, config,
+                                           executor=executor)
+            blocks = reference_image(images, rows_per_chunk=16, cols_per_chunk=64,
+                                     executor=executor)
+    np.testing.assert_array_equal(np.asarray(parallel.masks), np.asarray(serial.masks))
+    np.testing.assert_array_equal(parallel.variances, serial.variances)
+    assert all(np.array_equal(a, b) for a, b in zip(parallel.exemplars, serial.exemplars))
+    assert np.asarray(serial.masks).any() and np.asarray(serial.masks)[7].mean() > 0.2
+    np.testing.assert_array_equal(blocks, reference_image(images))
+
+
 def test_an_image_whose_hole_needs_a_crop_above_the_bound_is_left_to_the_tiles(
         wide_field) -> None:
     config = tiled_config(64)
