@@ -433,15 +433,15 @@ class LevelSetConfig(Section):
         reported (8: noise).
     keep_agreement : where the two inputs agree, keep their value (true); false takes the
         re-quantised meeting image wherever the smoothed inputs differ.
-    settle_steps : stop once the re-quantised meeting image ``(u + v) / 2 >= 0.5`` has not
-        changed in any pixel for this many steps (count; our addition, issue 14). 0: only
-        ``tolerance``, ``min_decrease`` and ``max_iterations`` stop a blend (METHOD.md's
-        rule), and on real captures none of the first two ever does: on an interior tile
-        of the 1 MP analytic capture all 219 blends ran the full 150 steps, though their
-        blends stopped changing after 111 steps at the median. 10 (the default) stops
-        them after 105 steps on average (70 % of the level sets' time); the blends then
-        differ from the 150-step ones in 22 pixels over 55 sampled blends
-        (docs/decisions.md, "level-set settling").
+    settle_steps : every this many steps, compare the re-quantised meeting image
+        ``(u + v) / 2 >= 0.5`` with the one this many steps before, and stop when no pixel
+        changed (count; our addition, issue 14). 0: only ``tolerance``, ``min_decrease``
+        and ``max_iterations`` stop a blend (METHOD.md's rule), and on real captures none
+        of the first two ever does: on an interior tile of the 1 MP analytic capture every
+        sampled blend ran the full 150 steps, though its meeting image last changed after
+        111 steps at the median. 10 (the default) took 25 % fewer steps and 16 % less
+        level-set time on 73 of that tile's blends, which then differ from the 150-step
+        ones in 23 pixels (docs/decisions.md, "level-set settling").
     """
 
     key: ClassVar[str] = "level_sets"

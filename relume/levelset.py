@@ -111,8 +111,8 @@ class BlendInfo:
     mean_difference : final mean ``|u - v|`` over the evolved (initially differing) pixels.
     converged : ``mean_difference < tolerance``.
     stalled : stopped because ``mean |u - v|`` stopped decreasing (before reaching tolerance).
-    settled : stopped because the re-quantised meeting image had not changed for
-        ``settle_steps`` steps (before reaching tolerance or the step limit).
+    settled : stopped because the re-quantised meeting image was what it had been
+        ``settle_steps`` steps before (before reaching tolerance or the step limit).
     vanished : some shadow component shrank below ``shrink_limit`` of its expected area (paper
         section 7.1: too little overlap between the two shadows).
     warning : human-readable description of the vanished components, or None.
@@ -289,9 +289,9 @@ def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = _BLEND.dt,
     min_decrease : stop when the mean ``|u - v|`` decreases by less than this relative amount
         in one step (it stopped decreasing; default 1e-5).
     active : (H, W) bool pixels over which the mean is taken; default where ``u0 != v0``.
-    settle_steps : stop when the re-quantised meeting image ``(u + v) / 2 >= 0.5`` has not
-        changed in any pixel for this many steps (default 10; 0 never stops so; our
-        addition, see the module docstring).
+    settle_steps : every this many steps, stop when the re-quantised meeting image
+        ``(u + v) / 2 >= 0.5`` is in every pixel what it was this many steps before (default
+        10; 0 never stops so; our addition, see the module docstring).
 
     Returns
     -------
@@ -443,9 +443,9 @@ def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
     min_component_area : smaller shadow components (mean input area, pixels) are not reported.
     keep_agreement : where ``lit_i == lit_j`` keep that value (default True); False takes the
         re-quantised meeting image wherever the smoothed inputs differ.
-    settle_steps : stop once the re-quantised meeting image has not changed in any pixel for
-        this many steps (default 10; 0: only ``tolerance``, ``min_decrease`` and
-        ``max_iterations`` stop it, METHOD.md's rule).
+    settle_steps : every this many steps, stop when the re-quantised meeting image is what
+        it was this many steps before (default 10; 0: only ``tolerance``, ``min_decrease``
+        and ``max_iterations`` stop it, METHOD.md's rule).
     return_info : also return a :class:`BlendInfo`.
 
     Returns

@@ -471,7 +471,7 @@ def ring_shadow_maps(tile: Tile, inputs: dict, config: Config,
 
 def window_with_crop_maps(ring: RingMaps | None, lit: np.ndarray):
     """The :class:`relume.upsampling.ShadowWindow` of ``ring`` with the crop's own shadow maps
-    ``lit`` (n, H, W) inside it (None without a ring)."""
+    ``lit`` (n, H, W) inside it (None without a ring). Writes ``lit`` into ``ring.lit``."""
     from relume.upsampling import ShadowWindow
 
     if ring is None:
