@@ -298,13 +298,18 @@ def evolve(u0: np.ndarray, v0: np.ndarray, dt: float = _BLEND.dt,
     u, v : (H, W) float32 evolved images.
     history : (steps + 1,) float64 mean ``|u - v|`` before each step and after the last.
     """
+    return _evolve_at(u0, v0, stable_dt(u0, v0, dt), tolerance, max_iterations, min_decrease,
+                      active, settle_steps)
+
+
+def _evolve_at(u0, v0, dt, tolerance, max_iterations, min_decrease, active, settle_steps):
+    """:func:`evolve` with a ``dt`` that is already stable (:func:`stable_dt`)."""
     u = np.ascontiguousarray(u0, dtype=np.float32).copy()
     v = np.ascontiguousarray(v0, dtype=np.float32).copy()
     if u.size >= 2 ** 31:
         raise ValueError(f"a level-set window of {u.shape} pixels is too large (< 2**31)")
     if active is None:
         active = u != v
-    dt = stable_dt(u, v, dt)
     u, v, _, history = _evolve(u, v, np.ascontiguousarray(active), np.float32(dt),
                                float(tolerance), int(max_iterations), float(min_decrease),
                                int(settle_steps))
@@ -394,8 +399,7 @@ def shadow_components(shadow_i: np.ndarray, shadow_j: np.ndarray, shadow_blend: 
     labels, n = ndimage.label(shadow_i | shadow_j, structure=np.ones((3, 3), bool))
     if n == 0:
         return []
-    idx = labels.ravel()
-    counts = [np.bincount(idx, weights=s.ravel(), minlength=n + 1)[1:]
+    counts = [np.bincount(labels[s], minlength=n + 1)[1:]
               for s in (shadow_i, shadow_j, shadow_blend)]
     out = []
     for a, b, c in zip(*counts):
@@ -467,8 +471,8 @@ def blend_shadow_maps(lit_i: np.ndarray, lit_j: np.ndarray,
         v0 = smooth_mask(lit_j[t:b, l:r], presmooth_sigma)
         active = u0 != v0
         info.dt = stable_dt(u0, v0, dt)
-        u, v, history = evolve(u0, v0, info.dt, tolerance, max_iterations, min_decrease,
-                               active, settle_steps)
+        u, v, history = _evolve_at(u0, v0, info.dt, tolerance, max_iterations, min_decrease,
+                                   active, settle_steps)
         blend = 0.5 * (u + v) >= 0.5
         window = out[t:b, l:r]
         if keep_agreement:

@@ -148,7 +148,8 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
                 max_gain: float = _SYNTH.max_gain, bandwidth: float | None = _SYNTH.bandwidth,
                 huber_k: float = _SYNTH.huber_k, tukey_c: float = _SYNTH.tukey_c,
                 slope_ridge: float = _SYNTH.slope_ridge, spread_limit: float = _SYNTH.spread_limit,
-                irls_tolerance: float = _SYNTH.irls_tolerance) -> Reconstruction:
+                irls_tolerance: float = _SYNTH.irls_tolerance,
+                left_out: int | None = None) -> Reconstruction:
     """Reconstruction based on shadow maps, ``R_reco`` (paper 6.1; METHOD.md "Synthesis").
 
     Per pixel and per hypothesis (lit, shadowed), computed only where it has weight
@@ -183,6 +184,8 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
     sh_neighbours, min_samples, min_weight, robust, irls_iterations, max_gain, bandwidth,
     huber_k, tukey_c, slope_ridge, spread_limit, irls_tolerance :
         the SH fit, see :func:`sh_extrapolate` (defaults: the configuration's ``synthesis``).
+    left_out : a measured direction whose samples the SH fit never uses (the validation
+        reconstructs a measured direction from its neighbours; default None).
 
     Returns
     -------
@@ -211,7 +214,7 @@ def reconstruct(direction: np.ndarray, triangle: np.ndarray, weights: np.ndarray
                        min_weight=min_weight, robust=robust, irls_iterations=irls_iterations,
                        max_gain=max_gain, bandwidth=bandwidth, huber_k=huber_k, tukey_c=tukey_c,
                        slope_ridge=slope_ridge, spread_limit=spread_limit,
-                       irls_tolerance=irls_tolerance)
+                       irls_tolerance=irls_tolerance, left_out=left_out)
     direction = normalize(np.asarray(direction, dtype=np.float64))
     need_lit = np.logical_or.reduce([m > 0 for m in maps])
     need_sh = np.logical_or.reduce([m < 1 for m in maps])

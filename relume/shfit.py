@@ -10,9 +10,14 @@ the two-band fit are fitted 64 side by side: every step of the IRLS (normal equa
 4x4 solves, residuals, weighted medians, robust weights) is a loop across these lanes, which
 the compiler turns into SIMD instructions, with a lane that has stopped masked out. That is
 2.3x faster than one pixel after another (``benchmarks/kernel_speed.py``: 0.65 -> 0.28 s for
-262,144 pixels). The 4x4 systems, symmetric positive definite by construction, are solved
-without pivoting and the weighted median is found by counting rather than sorting, so the
-values agree with the per-pixel algorithm to about 1e-8 relative, not bit for bit.
+262,144 pixels). The 4x4 systems, symmetric positive definite by construction, are factored
+``L D L^T`` without pivoting, each lane's factorisation straight-line code on scalars; the
+luminance residuals are ``lum . v - Y (lum . coef)`` with ``lum . v`` taken once per pixel;
+and the weighted median is found by counting rather than sorting. So the values agree with
+the per-pixel algorithm to about 1e-7 relative, not bit for bit. On the SH fits of a crop of
+the 1 MP analytic capture those two forms of the solve and of the residuals took 15 % less
+time than Gaussian elimination and residuals per channel (docs/decisions.md, "SH fit
+kernel").
 """
 
 from __future__ import annotations
@@ -140,61 +145,82 @@ def _slope_ridge(a, slope_ridge, spread_limit):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _solve_lanes(a, b, m, r, scale, factor, out, good):  # pragma: no cover - numba
+def _solve_lanes(a, b, factors, out, good):  # pragma: no cover - numba
     """Solve the symmetric positive definite 4x4 systems ``a x = b`` of all lanes (the upper
-    triangle of ``a``) by Gaussian elimination without pivoting, which is stable for them,
-    into ``out``; ``good`` is False where a pivot is not above 1e-12 of the largest diagonal
-    entry. ``m``, ``r``, ``scale`` and ``factor`` are scratch."""
+    triangle of ``a``) into ``out``: ``a = L D L^T`` without pivoting, which is stable for
+    them; ``good`` is False where a pivot is not above 1e-12 of the largest diagonal entry.
+
+    Each lane's factorisation is straight-line code on scalars (one reciprocal per pivot, the
+    pivot test a select), so the loop across the lanes vectorises; ``factors`` (10, lanes)
+    keeps the six multipliers and four reciprocal pivots for the substitutions, one channel
+    after another."""
     channels, lanes = b.shape[1], b.shape[2]
-    m[:] = a
-    r[:] = b
-    scale[:] = 0.0
-    for u in range(4):
-        for lane in range(lanes):
-            scale[lane] = max(scale[lane], abs(m[u, u, lane]))
     for lane in range(lanes):
-        good[lane] = scale[lane] > 0.0
-    for col in range(4):
+        a00, a01, a02, a03 = a[0, 0, lane], a[0, 1, lane], a[0, 2, lane], a[0, 3, lane]
+        a11, a12, a13 = a[1, 1, lane], a[1, 2, lane], a[1, 3, lane]
+        a22, a23, a33 = a[2, 2, lane], a[2, 3, lane], a[3, 3, lane]
+        tiny = 1e-12 * max(max(abs(a00), abs(a11)), max(abs(a22), abs(a33)))
+        ok = tiny > 0.0
+        ok = ok and a00 > tiny
+        i0 = 1.0 / (a00 if a00 > tiny else 1.0)
+        l10, l20, l30 = a01 * i0, a02 * i0, a03 * i0
+        a11 -= l10 * a01
+        a12 -= l10 * a02
+        a13 -= l10 * a03
+        a22 -= l20 * a02
+        a23 -= l20 * a03
+        a33 -= l30 * a03
+        ok = ok and a11 > tiny
+        i1 = 1.0 / (a11 if a11 > tiny else 1.0)
+        l21, l31 = a12 * i1, a13 * i1
+        a22 -= l21 * a12
+        a23 -= l21 * a13
+        a33 -= l31 * a13
+        ok = ok and a22 > tiny
+        i2 = 1.0 / (a22 if a22 > tiny else 1.0)
+        l32 = a23 * i2
+        a33 -= l32 * a23
+        ok = ok and a33 > tiny
+        i3 = 1.0 / (a33 if a33 > tiny else 1.0)
+        factors[0, lane], factors[1, lane], factors[2, lane] = l10, l20, l30
+        factors[3, lane], factors[4, lane], factors[5, lane] = l21, l31, l32
+        factors[6, lane], factors[7, lane], factors[8, lane], factors[9, lane] = i0, i1, i2, i3
+        good[lane] = ok
+    for c in range(channels):
         for lane in range(lanes):
-            if not m[col, col, lane] > 1e-12 * scale[lane]:
-                good[lane] = False
-                m[col, col, lane] = 1.0
-        for row in range(col + 1, 4):
-            for lane in range(lanes):
-                factor[lane] = m[col, row, lane] / m[col, col, lane]
-            for k in range(row, 4):
-                for lane in range(lanes):
-                    m[row, k, lane] -= factor[lane] * m[col, k, lane]
-            for c in range(channels):
-                for lane in range(lanes):
-                    r[row, c, lane] -= factor[lane] * r[col, c, lane]
-    for col in range(3, -1, -1):
-        for c in range(channels):
-            for lane in range(lanes):
-                out[col, c, lane] = r[col, c, lane]
-            for k in range(col + 1, 4):
-                for lane in range(lanes):
-                    out[col, c, lane] -= m[col, k, lane] * out[k, c, lane]
-            for lane in range(lanes):
-                out[col, c, lane] /= m[col, col, lane]
+            l10, l20, l30 = factors[0, lane], factors[1, lane], factors[2, lane]
+            l21, l31, l32 = factors[3, lane], factors[4, lane], factors[5, lane]
+            r0 = b[0, c, lane]
+            r1 = b[1, c, lane] - l10 * r0
+            r2 = b[2, c, lane] - l20 * r0 - l21 * r1
+            r3 = b[3, c, lane] - l30 * r0 - l31 * r1 - l32 * r2
+            x3 = r3 * factors[9, lane]
+            x2 = r2 * factors[8, lane] - l32 * x3
+            x1 = r1 * factors[7, lane] - l21 * x2 - l31 * x3
+            out[0, c, lane] = r0 * factors[6, lane] - l10 * x1 - l20 * x2 - l30 * x3
+            out[1, c, lane] = x1
+            out[2, c, lane] = x2
+            out[3, c, lane] = x3
 
 
 @njit(cache=True, nogil=True)
-def _residuals(basis, samples, coef, lum, residual, resid):  # pragma: no cover - numba
-    """``|lum . (v_j - Y_j coef)|`` of every candidate ``j`` and lane, into ``resid``."""
-    n_cand, channels, lanes = samples.shape
-    for j in range(n_cand):
-        resid[j, :] = 0.0
+def _residuals(basis, luminance, coef, lum, coef_luminance, resid):  # pragma: no cover - numba
+    """``|lum . (v_j - Y_j coef)|`` of every candidate ``j`` and lane, into ``resid``, as
+    ``|lum . v_j - Y_j (lum . coef)|``: ``luminance`` (n, lanes) holds the samples' ``lum . v_j``
+    (fixed over the IRLS), ``coef_luminance`` (4, lanes) is scratch."""
+    n_cand, lanes = luminance.shape
+    channels = coef.shape[1]
+    coef_luminance[:] = 0.0
+    for u in range(4):
         for c in range(channels):
             for lane in range(lanes):
-                residual[lane] = samples[j, c, lane]
-            for u in range(4):
-                for lane in range(lanes):
-                    residual[lane] -= basis[j, u] * coef[u, c, lane]
-            for lane in range(lanes):
-                resid[j, lane] += lum[c] * residual[lane]
+                coef_luminance[u, lane] += lum[c] * coef[u, c, lane]
+    for j in range(n_cand):
+        y0, y1, y2, y3 = basis[j, 0], basis[j, 1], basis[j, 2], basis[j, 3]
         for lane in range(lanes):
-            resid[j, lane] = abs(resid[j, lane])
+            resid[j, lane] = abs(luminance[j, lane] - y0 * coef_luminance[0, lane]
+                                 - y1 * coef_luminance[1, lane] - y2 * coef_luminance[2, lane]
+                                 - y3 * coef_luminance[3, lane])
 
 
 @njit(cache=True, nogil=True)
@@ -251,11 +277,12 @@ def _scratch(n_cand, channels, lanes):  # pragma: no cover - numba
     return (np.zeros((n_cand, lanes)), np.zeros((n_cand, lanes), np.bool_),
             np.zeros((n_cand, channels, lanes)), np.zeros(lanes, np.int64),
             np.ones((n_cand, lanes)), np.zeros((4, 4, lanes)), np.zeros((4, channels, lanes)),
-            np.zeros((4, channels, lanes)), np.zeros((4, channels, lanes)),
-            np.zeros((4, 4, lanes)), np.zeros((4, channels, lanes)), np.zeros(lanes, np.bool_),
-            np.zeros(lanes, np.int64), np.zeros((n_cand, lanes)), np.zeros((channels, lanes)),
+            np.zeros((4, channels, lanes)), np.zeros((4, channels, lanes)), np.zeros((10, lanes)),
+            np.zeros(lanes, np.bool_),
+            np.zeros(lanes, np.int64), np.zeros((n_cand, lanes)), np.zeros((n_cand, lanes)),
+            np.zeros((4, lanes)), np.zeros((channels, lanes)),
             (np.zeros(lanes), np.zeros(lanes), np.zeros(lanes), np.zeros(lanes), np.zeros(lanes),
-             np.zeros(lanes), np.zeros(lanes), np.zeros(lanes)),
+             np.zeros(lanes)),
             np.zeros(lanes, np.bool_), np.zeros(lanes, np.bool_))
 
 
@@ -268,9 +295,9 @@ def _fit_group(group, n, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
     :func:`_sh_fit_kernel` per lane. A lane that stops (its weights converged, its system
     singular, fewer than 4 samples of positive weight) keeps its last solution while the
     others go on."""
-    (prior, selected, samples, count, robust_weight, a, b, coef, trial, m, r, good,
-     effective, resid, top, per_lane, fitting, solved) = scratch
-    floor, scale, factor, weight, part, median, sigma, change = per_lane
+    (prior, selected, samples, count, robust_weight, a, b, coef, trial, factors, good,
+     effective, resid, luminance, coef_luminance, top, per_lane, fitting, solved) = scratch
+    floor, weight, part, median, sigma, change = per_lane
     huber_k, tukey_c, slope_ridge, spread_limit, irls_tolerance = tuning
     n_cand, channels, lanes = samples.shape
     _gather(group, n, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight, prior,
@@ -283,6 +310,7 @@ def _fit_group(group, n, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
             for c in range(channels):
                 top[c, lane] = max(top[c, lane], samples[j, c, lane])
                 v += lum[c] * samples[j, c, lane]
+            luminance[j, lane] = v
             floor[lane] += abs(v)     # unselected samples are 0
     for lane in range(lanes):      # the robust scale's floor: exact data has MAD 0
         floor[lane] = 1e-3 * floor[lane] / max(count[lane], 1) + 1e-9
@@ -292,7 +320,7 @@ def _fit_group(group, n, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
     for it in range(iterations + 1):
         _normal_equations(basis, prior, robust_weight, samples, weight, part, a, b, effective)
         _slope_ridge(a, slope_ridge, spread_limit)
-        _solve_lanes(a, b, m, r, scale, factor, trial, good)
+        _solve_lanes(a, b, factors, trial, good)
         going = False
         for lane in range(lanes):
             if fitting[lane]:
@@ -306,7 +334,7 @@ def _fit_group(group, n, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
                 going = True
         if not going or it == iterations or robust == 2:
             break
-        _residuals(basis, samples, coef, lum, part, resid)
+        _residuals(basis, luminance, coef, lum, coef_luminance, resid)
         _weighted_medians(resid, prior, selected, weight, part, median)
         for lane in range(lanes):
             sigma[lane] = max(1.4826 * median[lane], floor[lane])
@@ -421,8 +449,8 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
                    huber_k: float = _SYNTH.huber_k, tukey_c: float = _SYNTH.tukey_c,
                    slope_ridge: float = _SYNTH.slope_ridge,
                    spread_limit: float = _SYNTH.spread_limit,
-                   irls_tolerance: float = _SYNTH.irls_tolerance, stacks: tuple | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   irls_tolerance: float = _SYNTH.irls_tolerance, stacks: tuple | None = None,
+                   left_out: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Robust two-band SH extrapolation of one hypothesis at ``direction`` (paper 6.1 case 3).
 
     Sample selection (METHOD.md: "nearby measured directions observed in that state"): the
@@ -472,6 +500,9 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
     irls_tolerance : IRLS stops once no robust weight moves by more than this (default 1e-3).
     stacks : :func:`candidate_stacks` of these candidates (:func:`sh_candidates`), when the
         caller fits both hypotheses of one direction from a stored stack (gathered once).
+    left_out : a measured direction whose samples never enter the fit (the validation's own
+        target, :mod:`relume.validation`): it still counts among the ``sh_neighbours``
+        nearest and for the bandwidth, then it is dropped (default None: none).
 
     With fewer than ``min_samples`` (but at least one) selected samples only band 0 is fitted:
     the prior-weighted mean of the samples.
@@ -499,9 +530,12 @@ def sh_extrapolate(direction: np.ndarray, pixels: np.ndarray, diffuse: np.ndarra
     else:
         scale = bandwidth * max(angles[min(int(min_samples), len(angles)) - 1], 1e-6)
         proximity = np.exp(-(angles / scale) ** 2)
+    samples, states, rows = stacks or candidate_stacks(diffuse, sbar_measured, cand)
+    if left_out is not None:
+        kept = cand != left_out
+        cand, proximity, rows = cand[kept], proximity[kept], rows[kept]
     basis = np.ascontiguousarray(real_sh(measured_directions[cand], 2))
     basis_k = np.ascontiguousarray(real_sh(direction, 2)[0])
-    samples, states, rows = stacks or candidate_stacks(diffuse, sbar_measured, cand)
     kernel = _sh_fit_kernel if may_launch_parallel_kernels() else _sh_fit_kernel_serial
     kernel(pixels, rows, basis, basis_k, proximity, samples, states, bool(lit_state),
            float(min_weight), int(min_samples), int(irls_iterations), _ROBUST[robust],

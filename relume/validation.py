@@ -250,10 +250,9 @@ def _sharpness_errors(triple, inputs: dict):
     sharp = sharp.astype(np.float32)
     blurred = (lit[i].astype(np.float32) + sharp + lit[j]) / 3.0
     truth = encode(luminance(np.asarray(diffuse[m], np.float32)))
-    sbar = s["sbar"].copy()   # the inputs are shared by all tasks, so read-only
-    sbar[m] = 0.5        # m's own samples are neither lit nor shadowed enough to be fitted
     recos = reconstruct(directions[m], np.array([i, j, i]), np.array([1.0 - t, t, 0.0]),
-                        [sharp, blurred], sbar, diffuse, directions, **s["options"])
+                        [sharp, blurred], s["sbar"], diffuse, directions, left_out=m,
+                        **s["options"])      # m's own samples would give the answer away
     return [np.abs(encode(luminance(reco.image)) - truth) for reco in recos]
 
 

@@ -31,7 +31,9 @@ __all__ = ["METHOD_VERSION", "WorkFolder", "config_hash", "field_hash", "file_ha
 #: 3: the superres images mixed with model-guided interpolation and RBF (issue 13).
 #: 4: level-set blends stop once their meeting image has settled (``level_sets.settle_steps``,
 #: issue 14): a configuration written before reads with the new default.
-METHOD_VERSION = 4
+#: 5: the SH fit's 4x4 solves as ``L D L^T`` and its residuals on luminance first (the last bits
+#: of extrapolated pixels, issue 14).
+METHOD_VERSION = 5
 
 
 def field_hash(field: ReflectanceField) -> str:

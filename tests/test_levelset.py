@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relume.levelset import (_evolve, blend_shadow_maps, evolve, overlap_ratio, smooth_mask,
-                             stable_dt)
+from relume.levelset import (_evolve, blend_shadow_maps, evolve, overlap_ratio,
+                             shadow_components, smooth_mask, stable_dt)
 
 
 def ellipse(shape, cy, cx, rx, ry=None):
@@ -241,3 +241,23 @@ def test_differences_that_cannot_reach_a_region_are_dropped_and_its_blend_kept()
     assert np.array_equal(reduced[:, 110:], lit_i[:, 110:])
     np.testing.assert_array_equal(blend_shadow_maps(lit_i, reduced)[region],
                                   blend_shadow_maps(lit_i, lit_j)[region])
+
+
+def test_shadow_components_count_each_maps_shadow_per_component_of_the_union():
+    """The areas of ``shadow_i``, ``shadow_j`` and the blend in every 8-connected component of
+    ``shadow_i | shadow_j``, against a count per component; small components are left out."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(4)
+    shadow_i = ndimage.gaussian_filter(rng.normal(size=(90, 130)), 3) > 0.05
+    shadow_j = np.roll(shadow_i, 2, axis=1)
+    blend = np.roll(shadow_i, 1, axis=1) & ~(rng.random(shadow_i.shape) < 0.1)
+    labels, n = ndimage.label(shadow_i | shadow_j, structure=np.ones((3, 3), bool))
+    want = []
+    for label in range(1, n + 1):
+        inside = labels == label
+        areas = tuple(int(np.count_nonzero(s & inside)) for s in (shadow_i, shadow_j, blend))
+        if 0.5 * (areas[0] + areas[1]) >= 20:
+            want.append(areas)
+    assert 3 < len(want) < n
+    assert shadow_components(shadow_i, shadow_j, blend, min_area=20) == want

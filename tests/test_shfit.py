@@ -118,3 +118,31 @@ def test_a_pixel_fits_the_same_whoever_shares_its_call():
         part, part_code = sh_extrapolate(k, pixels, diffuse, sbar, d, lit_state=True)
         np.testing.assert_array_equal(part, whole[pixels])
         np.testing.assert_array_equal(part_code, whole_code[pixels])
+
+
+@pytest.mark.parametrize("lit_state", [True, False])
+def test_a_left_out_direction_never_enters_the_fit(lit_state):
+    """``left_out`` (the validation's own target) drops a measured direction after the
+    candidates and the bandwidth are chosen: with the default ``min_weight`` that is the fit,
+    bit for bit, of giving the direction ``Sbar = 0.5`` (selected in neither state), and with
+    any ``min_weight`` its samples, however wrong, do not change the fit."""
+    d, diffuse, sbar = _field(shape=(12, 20))
+    m = 17
+    pixels = np.arange(12 * 20)
+    undecided = sbar.copy()
+    undecided[m] = 0.5
+    want = sh_extrapolate(d[m], pixels, diffuse, undecided, d, lit_state=lit_state)
+    got = sh_extrapolate(d[m], pixels, diffuse, sbar, d, lit_state=lit_state, left_out=m)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    assert (got[1] == 2).sum() > 50
+    wrong = diffuse.copy()
+    wrong[m] += 5.0
+    for min_weight in (0.1, 0.5):
+        kept = sh_extrapolate(d[m], pixels, diffuse, sbar, d, lit_state=lit_state,
+                              left_out=m, min_weight=min_weight)
+        spoilt = sh_extrapolate(d[m], pixels, wrong, sbar, d, lit_state=lit_state,
+                                left_out=m, min_weight=min_weight)
+        np.testing.assert_array_equal(spoilt[0], kept[0])
+    used = sh_extrapolate(d[m], pixels, wrong, sbar, d, lit_state=lit_state, min_weight=0.1)
+    assert not np.array_equal(used[0], kept[0])     # without left_out it would be used
