@@ -274,16 +274,19 @@ def _robust_weights(resid, selected, sigma, tukey, huber_k, tukey_c, robust_weig
 @njit(cache=True, nogil=True)
 def _scratch(n_cand, channels, lanes):  # pragma: no cover - numba
     """The buffers of :func:`_fit_group` for one chunk (nothing is allocated per group)."""
-    return (np.zeros((n_cand, lanes)), np.zeros((n_cand, lanes), np.bool_),
-            np.zeros((n_cand, channels, lanes)), np.zeros(lanes, np.int64),
-            np.ones((n_cand, lanes)), np.zeros((4, 4, lanes)), np.zeros((4, channels, lanes)),
-            np.zeros((4, channels, lanes)), np.zeros((4, channels, lanes)), np.zeros((10, lanes)),
-            np.zeros(lanes, np.bool_),
-            np.zeros(lanes, np.int64), np.zeros((n_cand, lanes)), np.zeros((n_cand, lanes)),
-            np.zeros((4, lanes)), np.zeros((channels, lanes)),
-            (np.zeros(lanes), np.zeros(lanes), np.zeros(lanes), np.zeros(lanes), np.zeros(lanes),
-             np.zeros(lanes)),
-            np.zeros(lanes, np.bool_), np.zeros(lanes, np.bool_))
+    candidates, coefficients = (n_cand, lanes), (4, channels, lanes)
+    return (np.zeros(candidates), np.zeros(candidates, np.bool_),        # prior, selected
+            np.zeros((n_cand, channels, lanes)), np.zeros(lanes, np.int64),  # samples, count
+            np.ones(candidates),                                            # robust_weight
+            np.zeros((4, 4, lanes)), np.zeros(coefficients),                # a, b
+            np.zeros(coefficients), np.zeros(coefficients),                 # coef, trial
+            np.zeros((10, lanes)), np.zeros(lanes, np.bool_),               # factors, good
+            np.zeros(lanes, np.int64), np.zeros(candidates),                # effective, resid
+            np.zeros(candidates), np.zeros((4, lanes)),            # luminance, coef_luminance
+            np.zeros((channels, lanes)),                                    # top
+            (np.zeros(lanes), np.zeros(lanes), np.zeros(lanes), np.zeros(lanes),
+             np.zeros(lanes), np.zeros(lanes)),                             # per_lane
+            np.zeros(lanes, np.bool_), np.zeros(lanes, np.bool_))           # fitting, solved
 
 
 @njit(cache=True, nogil=True)
