@@ -316,6 +316,8 @@ class MemoryPeaks:
         self.workers_pss: dict[int, int] = {}
         self.total = self.total_pss = 0
         self.samples = 0
+        self.start = time.perf_counter()
+        self.peak_at: dict[str, float] = {}   # seconds from the start at which each peak was read
 
     @staticmethod
     def _sizes(process, pss: bool) -> tuple[int, int | None]:
@@ -346,20 +348,30 @@ class MemoryPeaks:
                 rss, pss = self._sizes(process, with_pss)
             except psutil.Error:
                 continue
+            if rss > max(self.workers.values(), default=0):
+                self._mark("largest_worker")
             self.workers[process.pid] = max(self.workers.get(process.pid, 0), rss)
             total += rss
             if with_pss:
                 self.workers_pss[process.pid] = max(self.workers_pss.get(process.pid, 0), pss)
                 total_pss += pss
+        if parent > self.parent:
+            self._mark("parent")
+        if total > self.total:
+            self._mark("all_processes")
         self.parent = max(self.parent, parent)
         self.total = max(self.total, total)
         if with_pss:
             self.total_pss = max(self.total_pss, total_pss)
         self.samples += 1
 
+    def _mark(self, peak: str) -> None:
+        self.peak_at[peak] = round(time.perf_counter() - self.start, 1)
+
     def facts(self) -> dict:
-        """The peaks in bytes."""
-        return {"parent_peak_bytes": self.parent,
+        """The peaks in bytes, and when each RSS peak was read (seconds from the start: the
+        CLI's log says which stage ran then)."""
+        return {"peak_at_seconds": dict(self.peak_at), "parent_peak_bytes": self.parent,
                 "largest_worker_peak_bytes": max(self.workers.values(), default=0),
                 "all_processes_peak_bytes": self.total,
                 "largest_worker_peak_pss_bytes": max(self.workers_pss.values(), default=0),
