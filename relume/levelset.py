@@ -98,6 +98,11 @@ _BLEND = DEFAULTS.level_sets
 #: Largest ``dt * max |grad u|`` allowed (:func:`stable_dt`): a property of the numerical
 #: scheme (measured, see :func:`stable_dt`), not a setting of the method.
 STABILITY_LIMIT = 0.5
+#: Moving pixels of a row fewer than this many pixels apart are stepped as one run
+#: (:func:`_row_runs`): the still pixels between them cost a wasted update each, but a longer
+#: run vectorises (a property of the implementation, not a setting of the method; it never
+#: changes a number).
+RUN_GAP = 8
 
 
 @dataclass
@@ -144,32 +149,91 @@ class BlendInfo:
 
 @njit(cache=True, nogil=True)
 def _moving_pixels(u, v):  # pragma: no cover - numba
-    """The pixels where ``u != v``, in raster order: (m, 5) int32 flat indices of each pixel
-    and of its right, left, lower and upper neighbours (clamped at the border: the replicated
-    border of the central differences)."""
-    h, w = u.shape
+    """The flat indices, in raster order, of the pixels where ``u != v`` (int32)."""
+    uf, vf = u.ravel(), v.ravel()
     count = 0
-    for r in range(h):
-        for c in range(w):
-            if u[r, c] != v[r, c]:
-                count += 1
-    where = np.empty((count, 5), np.int32)
+    for p in range(uf.size):
+        if uf[p] != vf[p]:
+            count += 1
+    moving = np.empty(count, np.int32)
     k = 0
-    for r in range(h):
-        for c in range(w):
-            if u[r, c] != v[r, c]:
-                where[k, 0] = r * w + c
-                where[k, 1] = r * w + min(c + 1, w - 1)
-                where[k, 2] = r * w + max(c - 1, 0)
-                where[k, 3] = min(r + 1, h - 1) * w + c
-                where[k, 4] = max(r - 1, 0) * w + c
-                k += 1
-    return where
+    for p in range(uf.size):
+        if uf[p] != vf[p]:
+            moving[k] = p
+            k += 1
+    return moving
+
+
+@njit(cache=True, nogil=True)
+def _row_runs(moving, h, w, gap):  # pragma: no cover - numba
+    """The moving pixels off the window's border as runs along rows, and those on it.
+
+    Returns ``runs`` (r, 2) int32, the flat ``[start, stop)`` of each run, inside one row's
+    columns ``1 .. w - 2`` of a row ``1 .. h - 2``: moving pixels of a row fewer than ``gap``
+    pixels apart share a run (the still pixels between them are updated to what they are);
+    and ``border`` (b,) int32, the flat indices of the moving pixels on the window's border,
+    whose clamped neighbours a run's fixed offsets cannot give."""
+    runs = np.empty((moving.size, 2), np.int32)
+    border = np.empty(moving.size, np.int32)
+    n_runs = n_border = 0
+    for k in range(moving.size):
+        p = moving[k]
+        r = p // w
+        c = p - r * w
+        if r == 0 or r == h - 1 or c == 0 or c == w - 1:
+            border[n_border] = p
+            n_border += 1
+        elif n_runs > 0 and (runs[n_runs - 1, 1] - 1) // w == r and \
+                p - runs[n_runs - 1, 1] < gap:
+            runs[n_runs - 1, 1] = p + 1
+        else:
+            runs[n_runs, 0] = p
+            runs[n_runs, 1] = p + 1
+            n_runs += 1
+    return runs[:n_runs].copy(), border[:n_border].copy()
+
+
+@njit(cache=True, nogil=True)
+def _step_run(uf, vf, u_next, v_next, start, stop, w, dt):  # pragma: no cover - numba
+    """One Euler step of the pixels ``start .. stop - 1`` of a row, away from the border
+    (neighbours at fixed offsets, so the loop vectorises). A still pixel (``u == v``) is
+    given its own value back: its step is ``(...) * 0``."""
+    u, v = uf[start:stop], vf[start:stop]
+    u_right, u_left = uf[start + 1:stop + 1], uf[start - 1:stop - 1]
+    u_below, u_above = uf[start + w:stop + w], uf[start - w:stop - w]
+    v_right, v_left = vf[start + 1:stop + 1], vf[start - 1:stop - 1]
+    v_below, v_above = vf[start + w:stop + w], vf[start - w:stop - w]
+    u_out, v_out = u_next[start:stop], v_next[start:stop]
+    for i in range(stop - start):
+        d = v[i] - u[i]
+        gx = 0.5 * (u_right[i] - u_left[i])
+        gy = 0.5 * (u_below[i] - u_above[i])
+        u_out[i] = u[i] + dt * np.sqrt(gx * gx + gy * gy) * d
+        gx = 0.5 * (v_right[i] - v_left[i])
+        gy = 0.5 * (v_below[i] - v_above[i])
+        v_out[i] = v[i] - dt * np.sqrt(gx * gx + gy * gy) * d
+
+
+@njit(cache=True, nogil=True)
+def _step_border_pixel(uf, vf, u_next, v_next, p, h, w, dt):  # pragma: no cover - numba
+    """One Euler step of the pixel ``p`` on the window's border (clamped neighbours: the
+    replicated border of the central differences)."""
+    r = p // w
+    c = p - r * w
+    right, left = r * w + min(c + 1, w - 1), r * w + max(c - 1, 0)
+    below, above = min(r + 1, h - 1) * w + c, max(r - 1, 0) * w + c
+    d = vf[p] - uf[p]
+    gx = 0.5 * (uf[right] - uf[left])
+    gy = 0.5 * (uf[below] - uf[above])
+    u_next[p] = uf[p] + dt * np.sqrt(gx * gx + gy * gy) * d
+    gx = 0.5 * (vf[right] - vf[left])
+    gy = 0.5 * (vf[below] - vf[above])
+    v_next[p] = vf[p] - dt * np.sqrt(gx * gx + gy * gy) * d
 
 
 @njit(cache=True, nogil=True)
 def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease,
-            settle_steps=0):  # pragma: no cover
+            settle_steps=0, run_gap=RUN_GAP):  # pragma: no cover
     """Explicit Euler steps of ``u_t = |grad u| (v - u)``, ``v_t = |grad v| (u - v)`` (central
     differences, replicated border) until ``mean |u - v|`` over ``active`` pixels is below
     ``tolerance`` or stops decreasing, or (``settle_steps`` > 0) the re-quantised meeting
@@ -182,8 +246,11 @@ def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease,
 
     Only the pixels where ``u != v`` at the start are visited (:func:`_moving_pixels`): where
     the two images agree both time derivatives are zero, so such a pixel never changes and
-    adds exactly 0 to the sum. The numbers are those of a sweep over the whole window, in
-    raster order (module docstring: two thirds of the time on a real capture's edges)."""
+    adds exactly 0 to the sum. They are stepped as runs along rows (:func:`_row_runs`,
+    :func:`_step_run`), the few on the window's border one by one, and the sum is then taken
+    over them in raster order: the numbers are those of a sweep over the whole window, in
+    raster order (module docstring: two thirds of the time on a real capture's edges; the
+    runs then take less than half of that, docs/decisions.md "level-set kernel")."""
     h, w = u.shape
     n_active = 0
     total = 0.0
@@ -196,33 +263,33 @@ def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease,
     history[0] = total / max(n_active, 1)
     if history[0] < tolerance:
         return u, v, 0, history[:1]
-    where = _moving_pixels(u, v)
+    moving = _moving_pixels(u, v)
+    runs, border = _row_runs(moving, h, w, run_gap)
     counted = active.ravel()
+    n_summed = 0
+    for k in range(moving.size):
+        n_summed += counted[moving[k]]
+    summed = np.empty(n_summed, np.int32)     # the moving pixels of the mean, in raster order
+    n_summed = 0
+    for k in range(moving.size):
+        if counted[moving[k]]:
+            summed[n_summed] = moving[k]
+            n_summed += 1
     uf, vf = u.ravel(), v.ravel()
     u_next, v_next = uf.copy(), vf.copy()
     # the blend's re-quantised pixel: (u + v) / 2 >= 0.5 in float32 is u + v >= 1
-    meeting = np.empty(where.shape[0], np.bool_)
-    for k in range(where.shape[0]):
-        meeting[k] = uf[where[k, 0]] + vf[where[k, 0]] >= 1.0
+    meeting = np.empty(moving.size, np.bool_)
+    for k in range(moving.size):
+        meeting[k] = uf[moving[k]] + vf[moving[k]] >= 1.0
     steps = 0
     for it in range(max_iterations):
+        for k in range(runs.shape[0]):
+            _step_run(uf, vf, u_next, v_next, runs[k, 0], runs[k, 1], w, dt)
+        for k in range(border.size):
+            _step_border_pixel(uf, vf, u_next, v_next, border[k], h, w, dt)
         total = 0.0
-        for k in range(where.shape[0]):
-            p, right, left, below, above = where[k, 0], where[k, 1], where[k, 2], where[k, 3], \
-                where[k, 4]
-            d = vf[p] - uf[p]
-            if d != 0.0:
-                gx = 0.5 * (uf[right] - uf[left])
-                gy = 0.5 * (uf[below] - uf[above])
-                u_next[p] = uf[p] + dt * np.sqrt(gx * gx + gy * gy) * d
-                gx = 0.5 * (vf[right] - vf[left])
-                gy = 0.5 * (vf[below] - vf[above])
-                v_next[p] = vf[p] - dt * np.sqrt(gx * gx + gy * gy) * d
-            else:
-                u_next[p] = uf[p]
-                v_next[p] = vf[p]
-            if counted[p]:
-                total += abs(u_next[p] - v_next[p])
+        for k in range(summed.size):
+            total += abs(u_next[summed[k]] - v_next[summed[k]])
         uf, u_next = u_next, uf
         vf, v_next = v_next, vf
         steps = it + 1
@@ -231,18 +298,18 @@ def _evolve(u, v, active, dt, tolerance, max_iterations, min_decrease,
             break
         if history[steps] > history[steps - 1] * (1.0 - min_decrease):
             break
-        if settle_steps > 0 and steps % settle_steps == 0 and _settled(uf, vf, where, meeting):
+        if settle_steps > 0 and steps % settle_steps == 0 and _settled(uf, vf, moving, meeting):
             break
     return uf.reshape(h, w), vf.reshape(h, w), steps, history[:steps + 1]
 
 
 @njit(cache=True, nogil=True)
-def _settled(uf, vf, where, meeting):  # pragma: no cover - numba
-    """Whether the re-quantised meeting image of the moving pixels ``where`` equals
-    ``meeting``, which is then updated to it."""
+def _settled(uf, vf, moving, meeting):  # pragma: no cover - numba
+    """Whether the re-quantised meeting image of the ``moving`` pixels equals ``meeting``,
+    which is then updated to it."""
     same = True
-    for k in range(where.shape[0]):
-        meets = uf[where[k, 0]] + vf[where[k, 0]] >= 1.0
+    for k in range(moving.size):
+        meets = uf[moving[k]] + vf[moving[k]] >= 1.0
         if meets != meeting[k]:
             meeting[k] = meets
             same = False

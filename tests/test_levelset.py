@@ -261,3 +261,59 @@ def test_shadow_components_count_each_maps_shadow_per_component_of_the_union():
             want.append(areas)
     assert 3 < len(want) < n
     assert shadow_components(shadow_i, shadow_j, blend, min_area=20) == want
+
+
+def sweep_evolve(u, v, active, dt, tolerance, max_iterations, min_decrease, settle_steps):
+    """The evolution as a whole-window sweep in numpy, every step over every pixel (clamped
+    central differences in float64 of float32 differences, images stored as float32, the
+    mean summed in raster order): what ``_evolve``'s runs and border pixels must give."""
+    h, w = u.shape
+    right, left = np.minimum(np.arange(w) + 1, w - 1), np.maximum(np.arange(w) - 1, 0)
+    below, above = np.minimum(np.arange(h) + 1, h - 1), np.maximum(np.arange(h) - 1, 0)
+
+    def speed(a):
+        gx = 0.5 * (a[:, right] - a[:, left]).astype(np.float64)
+        gy = 0.5 * (a[below] - a[above]).astype(np.float64)
+        return np.float64(dt) * np.sqrt(gx * gx + gy * gy)
+
+    def mean(a, b):
+        terms = np.abs(a - b)[active].astype(np.float64)
+        return (np.cumsum(terms)[-1] if terms.size else 0.0) / max(int(active.sum()), 1)
+
+    history = [mean(u, v)]
+    if history[0] < tolerance:
+        return u, v, history
+    meeting = u + v >= 1.0
+    for step in range(1, max_iterations + 1):
+        d = (v - u).astype(np.float64)
+        u, v = (u + speed(u) * d).astype(np.float32), (v - speed(v) * d).astype(np.float32)
+        history.append(mean(u, v))
+        if history[-1] < tolerance or history[-1] > history[-2] * (1.0 - min_decrease):
+            break
+        if settle_steps and step % settle_steps == 0:
+            now = u + v >= 1.0
+            if np.array_equal(now, meeting):
+                break
+            meeting = now
+    return u, v, history
+
+
+@pytest.mark.parametrize("shape", [(1, 40), (2, 30), (3, 3), (37, 53)])
+@pytest.mark.parametrize("run_gap", [1, 8, 64])
+def test_the_evolution_of_runs_is_a_sweep_of_the_whole_window_bit_for_bit(shape, run_gap):
+    """``_evolve`` steps only the moving pixels, as runs along rows and the border pixels one
+    by one; it gives the bits of a sweep over the whole window (:func:`sweep_evolve`), with
+    moving pixels on every border, still pixels inside runs and windows too thin for a run."""
+    rng = np.random.default_rng(sum(shape) + run_gap)
+    u0 = smooth_mask(rng.random(shape) < 0.5)
+    v0 = smooth_mask(rng.random(shape) < 0.5)
+    keep = rng.random(shape) < 0.2
+    v0[keep] = u0[keep]                                     # still pixels among moving ones
+    active = (u0 != v0) & (rng.random(shape) < 0.8)         # a mean over part of them
+    for settle in (0, 5):
+        args = (np.float32(0.9), 1e-4, 60, 1e-5, settle)
+        u, v, steps, history = _evolve(u0.copy(), v0.copy(), active, *args, run_gap)
+        want_u, want_v, want_history = sweep_evolve(u0.copy(), v0.copy(), active, *args)
+        assert steps == len(want_history) - 1 > 0
+        assert u.tobytes() == want_u.tobytes() and v.tobytes() == want_v.tobytes()
+        assert history.tobytes() == np.array(want_history).tobytes()
