@@ -193,6 +193,15 @@ def _row_runs(moving, h, w, gap):  # pragma: no cover - numba
     return runs[:n_runs].copy(), border[:n_border].copy()
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _speed(dt, right, left, below, above):  # pragma: no cover - numba
+    """``dt |grad|`` of a pixel from its four neighbours' values (central differences of
+    float32 values, in float64)."""
+    gx = 0.5 * (right - left)
+    gy = 0.5 * (below - above)
+    return dt * np.sqrt(gx * gx + gy * gy)
+
+
 @njit(cache=True, nogil=True)
 def _step_run(uf, vf, u_next, v_next, start, stop, w, dt):  # pragma: no cover - numba
     """One Euler step of the pixels ``start .. stop - 1`` of a row, away from the border
@@ -206,12 +215,8 @@ def _step_run(uf, vf, u_next, v_next, start, stop, w, dt):  # pragma: no cover -
     u_out, v_out = u_next[start:stop], v_next[start:stop]
     for i in range(stop - start):
         d = v[i] - u[i]
-        gx = 0.5 * (u_right[i] - u_left[i])
-        gy = 0.5 * (u_below[i] - u_above[i])
-        u_out[i] = u[i] + dt * np.sqrt(gx * gx + gy * gy) * d
-        gx = 0.5 * (v_right[i] - v_left[i])
-        gy = 0.5 * (v_below[i] - v_above[i])
-        v_out[i] = v[i] - dt * np.sqrt(gx * gx + gy * gy) * d
+        u_out[i] = u[i] + _speed(dt, u_right[i], u_left[i], u_below[i], u_above[i]) * d
+        v_out[i] = v[i] - _speed(dt, v_right[i], v_left[i], v_below[i], v_above[i]) * d
 
 
 @njit(cache=True, nogil=True)
@@ -223,12 +228,8 @@ def _step_border_pixel(uf, vf, u_next, v_next, p, h, w, dt):  # pragma: no cover
     right, left = r * w + min(c + 1, w - 1), r * w + max(c - 1, 0)
     below, above = min(r + 1, h - 1) * w + c, max(r - 1, 0) * w + c
     d = vf[p] - uf[p]
-    gx = 0.5 * (uf[right] - uf[left])
-    gy = 0.5 * (uf[below] - uf[above])
-    u_next[p] = uf[p] + dt * np.sqrt(gx * gx + gy * gy) * d
-    gx = 0.5 * (vf[right] - vf[left])
-    gy = 0.5 * (vf[below] - vf[above])
-    v_next[p] = vf[p] - dt * np.sqrt(gx * gx + gy * gy) * d
+    u_next[p] = uf[p] + _speed(dt, uf[right], uf[left], uf[below], uf[above]) * d
+    v_next[p] = vf[p] - _speed(dt, vf[right], vf[left], vf[below], vf[above]) * d
 
 
 @njit(cache=True, nogil=True)
