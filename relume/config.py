@@ -725,12 +725,15 @@ class TilingConfig(Section):
         is the untiled run's bit for bit and a hole is filled once, not by every tile it
         overlaps. An image one of whose hole groups would need more memory to fill than a
         tile's task (``relume.tiling.tile_memory_bytes``) is still filled by the tiles, so
-        that no task holds more. false (the default): every tile fills its crop's holes with
-        the pixels it holds. Measured (``benchmarks/scale.py --rows gilded-6mp-w2``): the
-        gilded icon tiled to 6 MP took 878 s without and 1145 s with it: filling 29 of its
-        30 images whole took 239 s, while the tiles' segmentation got about 9 s faster, and
-        its most costly image is left to the tiles either way (docs/decisions.md, "spatial
-        tiles").
+        that no task holds more. true (the default since issue 14, session 17): a tile's
+        halo overlaps its neighbours' (1.54 crop pixels per image pixel at 24 MP), so tiles
+        filling their own crops fill 1.5x the hole pixels of the image and the segmentation
+        per megapixel grew with the tile count (1.61x from 1 to 24 MP on the analytic
+        capture). false: every tile fills its crop's holes with the pixels it holds, which
+        clips a large lobe's sources at the crop's edge (cheaper for it, unlike the untiled
+        run). Measured the same day (``benchmarks/scale.py``): the 1 MP analytic capture
+        264 s false, 244 s true; the gilded icon tiled to 6 MP 482 s false, 500 s true
+        (docs/decisions.md, "spatial tiles").
     shadow_halo : pixels around a tile's crop, a multiple of 64, over which the shadow maps
         are level-set blended (section 5.2 and the sharp-shadow validation): the tile's own
         maps inside, the ring labelled from the capture's images and the whole image's
@@ -753,7 +756,7 @@ class TilingConfig(Section):
 
     tile_size: int = setting(512, 0)
     halo: int = setting(64, 0)
-    whole_image_fill: bool = setting(False)
+    whole_image_fill: bool = setting(True)
     shadow_halo: int = setting(64, 0)
     validation_ring: bool = setting(True)
 
