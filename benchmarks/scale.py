@@ -89,8 +89,10 @@ PSS_EVERY = 10
 #: Seconds an interrupted run (``--first-tiles``) gets to stop before it is killed: a worker
 #: in a numba kernel sees the interrupt only when the kernel returns.
 STOP_GRACE_SECONDS = 60.0
-STAGES = ("context", "segmentation", "maps", "mixing", "synthesis")
-PER_LIGHT_STAGES = ("context", "segmentation")
+STAGES = ("context", "hole filling", "segmentation", "maps", "mixing", "synthesis")
+#: Stages counted per megapixel and light. "hole filling" is the whole-image fill of the
+#: context stage (``tiling.whole_image_fill``): segmentation work done before the tiles.
+PER_LIGHT_STAGES = ("context", "hole filling", "segmentation")
 GIB = 2.0 ** 30
 
 #: The cluster of the projection (issue 14).
@@ -842,7 +844,7 @@ def _stage_cell(result: dict, stage: str) -> str:
 
 def table_lines(results: dict) -> list[str]:
     """The markdown table of every row (``-`` where a row or a value is missing)."""
-    header = ["row", "MP", "lights", "run", "context s/MP·light", "seg s/MP·light",
+    header = ["row", "MP", "lights", "run", "context s/MP·light", "fill s/MP·light", "seg s/MP·light",
               "maps s/MP·edge", "synth s/MP·img", "total s", "parent GiB", "largest worker GiB",
               "all GiB", "all GiB (PSS)", "output GiB", "PSNR whole min/mean", "PSNR band min/mean", "commit"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -858,7 +860,8 @@ def table_lines(results: dict) -> list[str]:
         cells = [name + (" (debug)" if result.get("debug") else ""),
                  _cell(result["width"] * result["height"] / 1e6), str(result.get("measured", "-")),
                  run + (f", {result['tiles']} tiles" if result.get("tiles") else ""),
-                 _stage_cell(result, "context"), _stage_cell(result, "segmentation"),
+                 _stage_cell(result, "context"), _stage_cell(result, "hole filling"),
+                 _stage_cell(result, "segmentation"),
                  _stage_cell(result, "maps"), _stage_cell(result, "synthesis"),
                  _cell(result["wall_seconds"]),
                  _cell(result["parent_peak_bytes"] / GIB), _cell(result["largest_worker_peak_bytes"] / GIB),
@@ -893,8 +896,11 @@ def target_lines(results: dict) -> list[str]:
         if not _ok(result) or "segmentation" not in result["per_unit"]:
             continue
         limit = 3.0 if name.startswith("gilded") else 1.0
-        value = result["per_unit"]["segmentation"]
-        lines.append(f"segmentation of {name}: {value:.3g} s per MP and light (target <= "
+        value, fill = result["per_unit"]["segmentation"], worker_seconds_per_unit(result, "hole filling")
+        parts = "" if fill is None else (f" ({value:.3g} in the tiles + {fill:.3g} whole-image hole "
+                                         "filling, its wall seconds x the workers)")
+        value += fill or 0.0
+        lines.append(f"segmentation of {name}: {value:.3g} s per MP and light{parts} (target <= "
                      f"{limit:g}) {'ok' if value <= limit else 'MISSED'}")
     lines += memory_lines(results.get("analytic-24mp-w2"))
     comparison = (results.get("tiled-vs-untiled-1mp") or {}).get("comparison")
@@ -941,7 +947,7 @@ def scaling_lines(results: dict) -> list[str]:
         if not (_ok(small) and _ok(large)):
             continue
         ratios = {stage: large["per_unit"][stage] / small["per_unit"][stage]
-                  for stage in ("context", "segmentation", "maps", "synthesis")
+                  for stage in ("context", "hole filling", "segmentation", "maps", "synthesis")
                   if small["per_unit"].get(stage) and large["per_unit"].get(stage)}
         same = "same commit" if large["commit"] == small["commit"] else "different commits"
         lines.append(f"cost per MP, {name} / analytic-1mp-w2 ({same}): "
@@ -1002,7 +1008,8 @@ def projection(results: dict, tile_size: int | None) -> list[str]:
     tile = source.get("tile_size") or tile_size or default_tile_size()
     tiles = math.ceil(width / tile) * math.ceil(height / tile)
     tile_mp = tile * tile / 1e6
-    units = {"context": lights, "segmentation": lights, "maps": dense, "synthesis": dense}
+    units = {"context": lights, "hole filling": lights, "segmentation": lights, "maps": dense,
+             "synthesis": dense}
     seconds, parts = {}, []
     for stage, count in units.items():
         cost = worker_seconds_per_unit(source, stage)

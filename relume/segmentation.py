@@ -806,74 +806,159 @@ def whole_image_fills(images, context: SegmentationContext, fills_out, config=No
     the tiles it overlaps.
 
     Image ``i``'s hole groups (:func:`relume.inpaint.hole_groups` of ``context.masks[i]``)
-    are filled one by one, each reading only its crop of the image and of its exemplar
-    images (``context.exemplars[i]``) from ``images`` (an (n, H, W, C) array-like, such as a
-    zarr array), with the whole image's locality scale and draws: what
-    :func:`relume.inpaint.fill_holes` of the whole image does. The filled values are written
-    here, by the caller's process, into ``fills_out`` (an (n, H, W, C) array or zarr array)
-    on the hole pixels; the others keep what they held, and only the hole pixels are meant
-    to be read back (:meth:`SegmentationContext.filled_image`). An image one of whose
-    crops exceeds ``largest_crop`` pixels is left to the tiles (which fill it on their crops,
-    with what they hold), so no task holds more than a tile's worth of pixels. Images are the
-    tasks of ``executor`` (serial when None).
+    are filled one by one, each on its crop of the image and of its exemplar images
+    (``context.exemplars[i]``), with the whole image's locality scale and draws: what
+    :func:`relume.inpaint.fill_holes` of the whole image does. The groups of all images are
+    gathered by the block of ``tiling.tile_size`` pixels their crop starts in
+    (:func:`fill_windows`), and a task reads the window around one block's groups from
+    ``images`` (an (n, H, W, C) array-like, such as a zarr array) once per image it needs:
+    a group's crop is a few thousand pixels, a chunk of the store a tile's, so reading each
+    crop on its own decoded a tile's chunk of every source for each group. The filled values
+    are written here, by the caller's process, into ``fills_out`` (an (n, H, W, C) array or
+    zarr array) on the hole pixels; the others keep what they held, and only the hole pixels
+    are meant to be read back (:meth:`SegmentationContext.filled_image`). An image one of
+    whose crops exceeds ``largest_crop`` pixels is left to the tiles (which fill it on their
+    crops, with what they hold), and a window holds at most ``largest_crop`` pixels of every
+    source of a fill (the image and its exemplars), so no task holds more than a tile's
+    worth of pixels. Images (finding their groups) and then windows are the tasks of
+    ``executor`` (serial when None).
 
     Returns the (n,) bool :attr:`SegmentationContext.filled`.
     """
     from relume.executor import SerialExecutor
 
     config = config or DEFAULTS
-    inputs = dict(images=images, masks=context.masks,
-                  variances=context.variances, image_area=context.image_area,
-                  options=config.hole_filling.fill_options(), seed=int(config.seed),
-                  largest_crop=largest_crop)
-    tasks = [(i, np.asarray(e, np.int64)) for i, e in enumerate(context.exemplars)]
-    bar = _progress_bar(len(tasks), progress, "hole filling")
-    filled = np.zeros(len(tasks), bool)
+    executor = executor or SerialExecutor()
+    options = config.hole_filling.fill_options()
+    margin = options.pop("source_margin")
+    found = dict(masks=context.masks, radius=options["radius"], margin=margin,
+                 largest_crop=largest_crop)
+    groups = list(executor.map(_hole_groups_task, list(range(len(context.exemplars))), found, 1))
+    budget = None if largest_crop is None else largest_crop * (1 + config.hole_filling.exemplar_images)
+    tasks = fill_windows(groups, context.exemplars, config.tiling.tile_size or 512, budget)
+    inputs = dict(images=images, masks=context.masks, variances=context.variances,
+                  image_area=context.image_area, options=options, seed=int(config.seed))
+    bar = _progress_bar(len(tasks), progress, "hole filling", unit="window")
     try:
-        results = (executor or SerialExecutor()).map(_whole_image_fill_task, tasks, inputs, 1)
-        for (i, _), pieces in zip(tasks, results):
-            filled[i] = pieces is not None
-            for rows, cols, own, values in pieces or []:
+        for pieces in executor.map(_fill_window_task, tasks, inputs, 1):
+            for i, rows, cols, own, values in pieces:
                 region = np.asarray(fills_out[i, rows, cols], dtype=np.float32)
                 region[own] = values
                 fills_out[i, rows, cols] = region
             bar.update()
     finally:
         bar.close()
-    return filled
+    return np.asarray([g is not None for g in groups], dtype=bool)
 
 
-def _whole_image_fill_task(task: tuple, inputs: dict) -> list | None:
-    """The hole filling of one image over the whole image (:func:`whole_image_fills`, a task
-    of the executor): per hole group ``(rows, cols, own, values)``, its crop, its pixels there
-    and their filled values (the caller writes them, so a task never writes to shared
-    storage); None when one of its crops is too large."""
-    from relume.inpaint import fill_hole_groups, fill_sources, hole_groups
+def _hole_groups_task(index: int, inputs: dict) -> list | None:
+    """Image ``index``'s hole groups (:func:`relume.inpaint.hole_groups`, a task of the
+    executor): ``[]`` without a hole, None when one group's crop exceeds
+    ``inputs["largest_crop"]`` pixels (the image is left to the tiles)."""
+    from relume.inpaint import hole_groups
 
-    index, exemplars = task
-    images, masks = inputs["images"], inputs["masks"]
-    options = dict(inputs["options"])
-    hole = np.asarray(masks[index], dtype=bool)
+    hole = np.asarray(inputs["masks"][index], dtype=bool)
     if not hole.any():
         return []
-    groups = hole_groups(hole, options["radius"], options.pop("source_margin"))
+    groups = hole_groups(hole, inputs["radius"], inputs["margin"])
     largest = inputs["largest_crop"]
-    if largest is not None and any((ys.stop - ys.start) * (xs.stop - xs.start) > largest
-                                   for ys, xs, _ in groups):
+    if largest is not None and any(_area(ys, xs) > largest for ys, xs, _ in groups):
         return None
+    return groups
 
-    def read_sources(rows, cols):
-        image = np.asarray(images[index, rows, cols], dtype=np.float32)
-        others = np.stack([np.asarray(images[j, rows, cols], dtype=np.float32)
-                           for j in exemplars]) if len(exemplars) else None
-        valid = None if others is None else ~np.stack(
-            [np.asarray(masks[j, rows, cols], dtype=bool) for j in exemplars])
-        return fill_sources(image, hole[rows, cols], others, valid)
 
-    crops = fill_hole_groups(groups, hole, read_sources, float(inputs["variances"][index]),
-                             int(inputs["image_area"]), seed=inputs["seed"],
-                             image_index=int(index), **options)
-    return [(ys, xs, own, result[own]) for (ys, xs, own), result in zip(groups, crops)]
+def _area(rows: slice, cols: slice) -> int:
+    return (rows.stop - rows.start) * (cols.stop - cols.start)
+
+
+def fill_windows(groups: list, exemplars: list, block: int, budget: int | None = None) -> list:
+    """The tasks of :func:`whole_image_fills`: per task a window ``(rows, cols)`` of the image
+    and its ``[(image, exemplars, groups)]``, the hole groups (``groups[i]``, as
+    :func:`relume.inpaint.hole_groups` gives them; None or [] for an image without any to
+    fill) whose crops start in one ``block`` x ``block`` block of the image, the window the
+    union of their crops. A task reads the window of every image it fills and of their
+    exemplars; when that exceeds ``budget`` pixels (None: no bound) the block's groups are
+    split over several tasks, in order, so a task holds at most ``budget`` source pixels or
+    a single group's crop of its sources."""
+    members = sorted(((ys.start // block, xs.start // block, i, k), (ys, xs, own))
+                     for i, found in enumerate(groups)
+                     for k, (ys, xs, own) in enumerate(found or []))
+    tasks, window = [], None
+    for (row, col, i, _), group in members:
+        if window is not None and (window.block != (row, col)
+                                   or not window.fits(i, group, exemplars, budget)):
+            tasks.append(window.task(exemplars))
+            window = None
+        window = window or _FillWindow((row, col))
+        window.add(i, group, exemplars)
+    if window is not None:
+        tasks.append(window.task(exemplars))
+    return tasks
+
+
+class _FillWindow:
+    """The hole groups of one task of :func:`fill_windows` as they are gathered: the union
+    of their crops and the images it must read."""
+
+    def __init__(self, block: tuple[int, int]) -> None:
+        self.block, self.groups, self.images = block, {}, set()
+        self.bounds = None          # (top, bottom, left, right)
+
+    def _grown(self, group) -> tuple[int, int, int, int]:
+        ys, xs, _ = group
+        if self.bounds is None:
+            return ys.start, ys.stop, xs.start, xs.stop
+        top, bottom, left, right = self.bounds
+        return min(top, ys.start), max(bottom, ys.stop), min(left, xs.start), max(right, xs.stop)
+
+    def fits(self, image: int, group, exemplars: list, budget: int | None) -> bool:
+        if budget is None:
+            return True
+        top, bottom, left, right = self._grown(group)
+        images = self.images | {image} | {int(j) for j in exemplars[image]}
+        return (bottom - top) * (right - left) * len(images) <= budget
+
+    def add(self, image: int, group, exemplars: list) -> None:
+        self.bounds = self._grown(group)
+        self.images |= {image} | {int(j) for j in exemplars[image]}
+        self.groups.setdefault(image, []).append(group)
+
+    def task(self, exemplars: list) -> tuple:
+        top, bottom, left, right = self.bounds
+        return (slice(top, bottom), slice(left, right),
+                [(i, np.asarray(exemplars[i], np.int64), found) for i, found in self.groups.items()])
+
+
+def _fill_window_task(task: tuple, inputs: dict) -> list:
+    """The hole groups of one window (:func:`fill_windows`, a task of the executor), each
+    filled as :func:`relume.inpaint.fill_holes` of the whole image fills it, from the window
+    of every source read once. Returns per group ``(image, rows, cols, own, values)``: its
+    crop in the image, its pixels there and their filled values (the caller writes them, so
+    a task never writes to shared storage)."""
+    from relume.inpaint import fill_hole_groups, fill_sources
+
+    rows, cols, items = task
+    images, masks = inputs["images"], inputs["masks"]
+    top, left = rows.start, cols.start
+    needed = sorted({i for i, _, _ in items}.union(*(set(e.tolist()) for _, e, _ in items)))
+    pixels = {j: np.asarray(images[j, rows, cols], dtype=np.float32) for j in needed}
+    holes = {j: np.asarray(masks[j, rows, cols], dtype=bool) for j in needed}
+    out = []
+    for i, exemplars, groups in items:
+        local = [(slice(ys.start - top, ys.stop - top), slice(xs.start - left, xs.stop - left),
+                  own) for ys, xs, own in groups]
+
+        def read_sources(ys, xs, i=i, exemplars=exemplars):
+            others = (np.stack([pixels[j][ys, xs] for j in exemplars]) if len(exemplars)
+                      else None)
+            valid = None if others is None else ~np.stack([holes[j][ys, xs] for j in exemplars])
+            return fill_sources(pixels[i][ys, xs], holes[i][ys, xs], others, valid)
+
+        crops = fill_hole_groups(local, holes[i], read_sources, float(inputs["variances"][i]),
+                                 int(inputs["image_area"]), seed=inputs["seed"],
+                                 image_index=int(i), origin=(top, left), **inputs["options"])
+        out += [(i, ys, xs, own, result[own]) for (ys, xs, own), result in zip(groups, crops)]
+    return out
 
 
 class _ImageByImage:
@@ -890,10 +975,10 @@ class _ImageByImage:
         return len(self.array)
 
 
-def _progress_bar(total: int, enabled: bool, label: str):
+def _progress_bar(total: int, enabled: bool, label: str, unit: str = "img"):
     from relume.progress import progress
 
-    return progress(total=total, desc=label, unit="img", enabled=enabled)
+    return progress(total=total, desc=label, unit=unit, enabled=enabled)
 
 
 def segment_field(field, config=None, workers: int | None = None, progress: bool = False,

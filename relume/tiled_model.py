@@ -32,7 +32,6 @@ keeps only each tile's coefficients (:mod:`relume.export.tiles`).
 from __future__ import annotations
 
 import json
-import time
 from collections import OrderedDict
 from pathlib import Path
 
@@ -72,7 +71,7 @@ def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
     from relume.model import MANIFEST, MODEL_FORMAT_VERSION, STORE, _create_root
     from relume.outputs import check_output, replace_output, remove_path
     from relume.report import RunSummary
-    from relume.tiling import combine_results, context_stage, run_tiles
+    from relume.tiling import combine_results, reported_context_stage, run_tiles
     from relume.workfolder import WorkFolder, config_hash, field_hash, file_hashes
 
     output = check_output(Path(output), overwrite)
@@ -85,11 +84,8 @@ def fit_tiled(field: ReflectanceField, output: str | Path, config: Config, *,
     tiles = tile_grid(height, width, config.tiling.tile_size, config.tiling.halo)
     summary = RunSummary(measured=field.n)
     with open_executor(executor, config.execution) as executor:
-        start = time.perf_counter()
-        context = context_stage(field, work, config, progress, executor)
-        summary.seconds["context"] = time.perf_counter() - start
-        echo(f"context: {summary.seconds['context']:.1f} s ({len(tiles)} tiles of "
-             f"{config.tiling.tile_size} px with a {config.tiling.halo} px halo)")
+        context = reported_context_stage(field, work, config, progress, executor, summary,
+                                         echo, len(tiles))
         if not work.done("measured"):
             root = _create_root(store, MODEL_FORMAT_VERSION)
             root.create_group(TILES_GROUP)

@@ -55,9 +55,9 @@ from relume.config import Config
 from relume.executor import Executor
 from relume.field import ReflectanceField
 
-__all__ = ["Tile", "combine_results", "context_stage", "fit_tile", "run_tiles", "synthesise_tile",
-           "tile_count", "tile_grid", "tile_memory_bytes", "tile_workers", "tiles_at_once",
-           "upsample_tiled"]
+__all__ = ["Tile", "combine_results", "context_stage", "fit_tile", "reported_context_stage",
+           "run_tiles", "synthesise_tile", "tile_count", "tile_grid", "tile_memory_bytes",
+           "tile_workers", "tiles_at_once", "upsample_tiled"]
 
 #: The dense store, the masks and the hole fills of the work folder.
 DENSE_STORE, MASK_STORE, FILL_STORE = "dense.zarr", "masks.zarr", "fills.zarr"
@@ -182,14 +182,8 @@ def upsample_tiled(field: ReflectanceField, work, config: Config, executor: Exec
     directions, level, parents = dense_lights(field.directions, config.levels, field.full_sphere)
     context = None
     if model is None:
-        start = time.perf_counter()
-        context = context_stage(field, work, config, progress, executor)
-        summary.seconds["context"] = time.perf_counter() - start
-        filled = "" if context.filled is None else (
-            f", hole filling of {int(context.filled.sum())} of {field.n} images")
-        echo(f"context: {summary.seconds['context']:.1f} s (highlight masks and exemplars of "
-             f"the whole image{filled}; {len(tiles)} tiles of {config.tiling.tile_size} px "
-             f"with a {config.tiling.halo} px halo)")
+        context = reported_context_stage(field, work, config, progress, executor, summary,
+                                         echo, len(tiles))
     _create_dense_store(work.path / DENSE_STORE, len(directions), field.shape, config)
     results = run_tiles(field, tiles, context, work, config, executor, progress, stop_after,
                         dense=work.path / DENSE_STORE,
@@ -223,10 +217,32 @@ class DenseLights:
     shadow_trust: float | None
 
 
-def context_stage(field, work, config: Config, progress: bool, executor: Executor | None = None):
+def reported_context_stage(field, work, config: Config, progress: bool, executor: Executor | None,
+                           summary, echo, tiles: int):
+    """:func:`context_stage`, its seconds in ``summary`` (:class:`relume.report.RunSummary`)
+    as two stages, ``context`` (the highlight masks and exemplars) and ``hole filling`` (the
+    whole-image fill, when it ran), each echoed: the fill is segmentation work moved out of
+    the tiles, and a benchmark must be able to count it as such."""
+    start, seconds = time.perf_counter(), {}
+    context = context_stage(field, work, config, progress, executor, seconds)
+    fill = seconds.get("hole filling")
+    summary.seconds["context"] = time.perf_counter() - start - (fill or 0.0)
+    echo(f"context: {summary.seconds['context']:.1f} s (highlight masks and exemplars of "
+         f"the whole image; {tiles} tiles of {config.tiling.tile_size} px with a "
+         f"{config.tiling.halo} px halo)")
+    if fill is not None:
+        summary.seconds["hole filling"] = fill
+        echo(f"hole filling: {fill:.1f} s (over the whole image: {int(context.filled.sum())} "
+             f"of {field.n} images; the tiles fill the others' holes on their crops)")
+    return context
+
+
+def context_stage(field, work, config: Config, progress: bool, executor: Executor | None = None,
+                  seconds: dict | None = None):
     """The whole image's :class:`relume.segmentation.SegmentationContext`, its masks and
     (with ``tiling.whole_image_fill``) its hole fills in zarr arrays of the work folder
-    (computed once, the fills with ``executor``; read back on resume)."""
+    (computed once, the fills with ``executor``; read back on resume). When the fills are
+    computed, their wall seconds go into ``seconds["hole filling"]``."""
     import zarr
 
     from relume.segmentation import SegmentationContext, whole_image_context
@@ -248,7 +264,10 @@ def context_stage(field, work, config: Config, progress: bool, executor: Executo
     context = whole_image_context(field.images, field.directions, config, field.full_sphere,
                                   masks_out=masks, progress=progress, executor=executor)
     if config.tiling.whole_image_fill:
+        start = time.perf_counter()
         context = _fill_stage(field, work, context, config, executor, progress)
+        if seconds is not None:
+            seconds["hole filling"] = time.perf_counter() - start
     filled = None if context.filled is None else context.filled.tolist()
     facts.write_text(json.dumps({"exemplars": [e.tolist() for e in context.exemplars],
                                  "variances": context.variances.tolist(),

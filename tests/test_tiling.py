@@ -129,8 +129,10 @@ def test_tiles_beyond_the_halo_stay_close_to_untiled(wide_field, untiled_images,
     assert psnr(untiled_images, np.asarray(tiled.images)) >= 50
     np.testing.assert_array_equal(np.asarray(tiled.images[:wide_field.n]), wide_field.images)
     assert any(line.startswith("context:") and "4 tiles of 64 px" in line for line in lines)
-    filling = [line for line in lines if f"hole filling of {wide_field.n} of" in line]
+    filling = [line for line in lines if line.startswith("hole filling:")
+               and f"{wide_field.n} of {wide_field.n} images" in line]
     assert len(filling) == int(whole_image_fill)
+    assert ("  hole filling" in "\n".join(lines)) == whole_image_fill   # the summary's stage
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())   # work folder removed
     reports = tiled.metadata["field"]["edge_reports"]
     edges = [(r["level"], tuple(r["ends"])) for r in reports]
@@ -214,6 +216,40 @@ def test_the_whole_image_context_on_worker_processes_is_the_serial_one(wide_fiel
     assert all(np.array_equal(a, b) for a, b in zip(parallel.exemplars, serial.exemplars))
     assert np.asarray(serial.masks).any() and np.asarray(serial.masks)[7].mean() > 0.2
     np.testing.assert_array_equal(blocks, reference_image(images))
+
+
+def test_the_whole_image_fill_gives_the_same_values_in_windows_of_any_size(wide_field) -> None:
+    """The whole-image fill gathers the hole groups of all images in windows that read each
+    source once (:func:`relume.segmentation.fill_windows`): every group lands in one window
+    that holds its crop, and its filled values do not depend on the window it was read in."""
+    from relume.inpaint import hole_groups
+    from relume.segmentation import _fill_window_task, fill_windows
+
+    config = tiled_config(64)
+    fill = config.hole_filling
+    context = whole_image_context(wide_field.images, wide_field.directions, config)
+    masks = np.asarray(context.masks)
+    groups = [hole_groups(m, fill.radius, fill.source_margin) if m.any() else [] for m in masks]
+    count = sum(len(g) for g in groups)
+    assert count > 8
+    inputs = dict(images=wide_field.images, masks=masks, variances=context.variances,
+                  image_area=context.image_area, seed=int(config.seed),
+                  options={k: v for k, v in fill.fill_options().items() if k != "source_margin"})
+    values = {}
+    for budget in (None, 0):
+        tasks = fill_windows(groups, context.exemplars, 64, budget)
+        held = [(i, ys.start, ys.stop, xs.start, xs.stop)
+                for rows, cols, items in tasks for i, _, found in items
+                for ys, xs, _ in found
+                if rows.start <= ys.start and ys.stop <= rows.stop
+                and cols.start <= xs.start and xs.stop <= cols.stop]
+        assert len(held) == len(set(held)) == count          # each group once, inside its window
+        assert len(tasks) == count if budget == 0 else len(tasks) < count
+        pieces = [piece for task in tasks for piece in _fill_window_task(task, inputs)]
+        values[budget] = {(i, ys.start, xs.start): v for i, ys, xs, _, v in pieces}
+    assert values[None].keys() == values[0].keys()
+    for key, value in values[None].items():
+        np.testing.assert_array_equal(value, values[0][key])
 
 
 def test_an_image_whose_hole_needs_a_crop_above_the_bound_is_left_to_the_tiles(
