@@ -896,10 +896,10 @@ def target_lines(results: dict) -> list[str]:
         if not _ok(result) or "segmentation" not in result["per_unit"]:
             continue
         limit = 3.0 if name.startswith("gilded") else 1.0
-        value, fill = result["per_unit"]["segmentation"], worker_seconds_per_unit(result, "hole filling")
-        parts = "" if fill is None else (f" ({value:.3g} in the tiles + {fill:.3g} whole-image hole "
+        tiles, fill = result["per_unit"]["segmentation"], worker_seconds_per_unit(result, "hole filling")
+        parts = "" if fill is None else (f" ({tiles:.3g} in the tiles + {fill:.3g} whole-image hole "
                                          "filling, its wall seconds x the workers)")
-        value += fill or 0.0
+        value = segmentation_cost(result)
         lines.append(f"segmentation of {name}: {value:.3g} s per MP and light{parts} (target <= "
                      f"{limit:g}) {'ok' if value <= limit else 'MISSED'}")
     lines += memory_lines(results.get("analytic-24mp-w2"))
@@ -946,11 +946,14 @@ def scaling_lines(results: dict) -> list[str]:
         large = results.get(name)
         if not (_ok(small) and _ok(large)):
             continue
-        ratios = {stage: large["per_unit"][stage] / small["per_unit"][stage]
-                  for stage in ("context", "hole filling", "segmentation", "maps", "synthesis")
-                  if small["per_unit"].get(stage) and large["per_unit"].get(stage)}
+        costs = [{**row["per_unit"], "segmentation": segmentation_cost(row)}
+                 for row in (small, large)]
+        ratios = {stage: costs[1][stage] / costs[0][stage]
+                  for stage in ("context", "segmentation", "maps", "synthesis")
+                  if costs[0].get(stage) and costs[1].get(stage)}
         same = "same commit" if large["commit"] == small["commit"] else "different commits"
-        lines.append(f"cost per MP, {name} / analytic-1mp-w2 ({same}): "
+        lines.append(f"cost per MP, {name} / analytic-1mp-w2 ({same}; segmentation with the "
+                     "whole-image hole filling): "
                      + ", ".join(f"{stage} {r:.2f}x" for stage, r in ratios.items())
                      + f" (target <= 1.3x) {'ok' if max(ratios.values()) <= 1.3 else 'MISSED'}")
     if not _ok(results.get("analytic-24mp-w2")):
@@ -973,6 +976,14 @@ def dense_count(lights: int, levels: int) -> int:
     from relume.synthetic import dome_directions
 
     return len(subdivide_directions(dome_directions(lights), levels)) - lights
+
+
+def segmentation_cost(result: dict) -> float:
+    """Segmentation in worker seconds per megapixel and light: the tiles' segmentation and
+    the whole-image hole filling of the context stage (``tiling.whole_image_fill``), which is
+    segmentation work done before the tiles."""
+    fill = worker_seconds_per_unit(result, "hole filling")
+    return result["per_unit"]["segmentation"] + (fill or 0.0)
 
 
 def worker_seconds_per_unit(result: dict, stage: str) -> float | None:

@@ -720,8 +720,8 @@ class TilingConfig(Section):
         lights. The parts of a stage that look further (the highlight masks with their
         largest-component rule, the exemplar choice of hole filling and its locality scale)
         are computed once over the whole image and handed to every tile.
-    whole_image_fill : hole-fill the highlights over the whole image, image by image, before
-        the tiles (``relume.segmentation.whole_image_fills``), so that every tile's ``D``
+    whole_image_fill : hole-fill the highlights over the whole image before the tiles
+        (``relume.segmentation.whole_image_fills``), so that every tile's ``D``
         is the untiled run's bit for bit and a hole is filled once, not by every tile it
         overlaps. An image one of whose hole groups would need more memory to fill than a
         tile's task (``relume.tiling.tile_memory_bytes``) is still filled by the tiles, so
@@ -732,7 +732,7 @@ class TilingConfig(Section):
         capture). false: every tile fills its crop's holes with the pixels it holds, which
         clips a large lobe's sources at the crop's edge (cheaper for it, unlike the untiled
         run). Measured the same day (``benchmarks/scale.py``): the 1 MP analytic capture
-        264 s false, 244 s true; the gilded icon tiled to 6 MP 482 s false, 500 s true
+        264 s false, 244 s true; the gilded icon tiled to 6 MP 482 s false, 409 s true
         (docs/decisions.md, "spatial tiles").
     shadow_halo : pixels around a tile's crop, a multiple of 64, over which the shadow maps
         are level-set blended (section 5.2 and the sharp-shadow validation): the tile's own

@@ -9,11 +9,11 @@ spatial tile instead:
    (:func:`relume.segmentation.whole_image_context`): the highlight masks (their
    largest-component rule must see whole components; kept as a zarr array in the work
    folder), the exemplar lights of hole filling and its locality scale. With
-   ``tiling.whole_image_fill`` the holes are then filled over the whole image, image by image
-   on the executor, each hole group reading only its crop
-   (:func:`relume.segmentation.whole_image_fills`, into a zarr array of the work folder):
-   a tile's ``D`` is then the untiled run's, and a hole is filled once instead of by every
-   tile that overlaps it.
+   ``tiling.whole_image_fill`` (the default) the holes are then filled over the whole image
+   on the executor, each hole group on its crop, the groups gathered in windows that read
+   every source once (:func:`relume.segmentation.whole_image_fills`, into a zarr array of
+   the work folder): a tile's ``D`` is then the untiled run's, and a hole is filled once
+   instead of by every tile that overlaps it.
 2. ``tiles``: every tile reads its pixels and a halo of ``tiling.halo`` pixels around them,
    runs segmentation, map upsampling and synthesis on them (paper sections 4-6, the same
    functions as untiled) and writes its core -- the tile without the halo -- into the dense
