@@ -735,9 +735,15 @@ class SegmentationContext:
         hole = np.asarray(self.masks[index], dtype=bool)
         if self.fills is None or not self.filled[index] or not hole.any():
             return None
-        rows, cols = self.window or (slice(None), slice(None))
-        fill = np.asarray(self.fills[index, rows, cols], dtype=np.float32)
-        return np.where(hole[..., None], fill, np.asarray(image, dtype=np.float32))
+        # read the fills only over the hole's bounding box: a chunk decoded is a tile's
+        hole_rows, hole_cols = np.flatnonzero(hole.any(axis=1)), np.flatnonzero(hole.any(axis=0))
+        box = (slice(hole_rows[0], hole_rows[-1] + 1), slice(hole_cols[0], hole_cols[-1] + 1))
+        top, left = self.origin if self.window is not None else (0, 0)
+        fill = np.asarray(self.fills[index, top + box[0].start:top + box[0].stop,
+                                     left + box[1].start:left + box[1].stop], dtype=np.float32)
+        out = np.array(image, dtype=np.float32)
+        np.copyto(out[box], fill, where=hole[box][..., None])
+        return out
 
     def fill_options(self) -> list[dict]:
         """Per light, the keyword arguments of :func:`relume.inpaint.fill_holes` that make a
