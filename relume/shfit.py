@@ -10,7 +10,11 @@ the two-band fit are fitted 64 side by side: every step of the IRLS (normal equa
 4x4 solves, residuals, weighted medians, robust weights) is a loop across these lanes, which
 the compiler turns into SIMD instructions, with a lane that has stopped masked out. That is
 2.3x faster than one pixel after another (``benchmarks/kernel_speed.py``: 0.65 -> 0.28 s for
-262,144 pixels). The 4x4 systems, symmetric positive definite by construction, are factored
+262,144 pixels). Each lane's selected samples are packed into its first rows, and a chunk's
+pixels are grouped by how many they select, so a group's steps loop over about as many rows
+as its pixels have samples (11 of the 16 candidates on average in a frame of the analytic
+capture), not over all candidates; the sums run over the same samples in the same order, so
+packing changes no bit. The 4x4 systems, symmetric positive definite by construction, are factored
 ``L D L^T`` without pivoting, each lane's factorisation straight-line code on scalars; the
 luminance residuals are ``lum . v - Y (lum . coef)`` with ``lum . v`` taken once per pixel;
 and the weighted median is found by counting rather than sorting. So the values agree with
@@ -77,48 +81,61 @@ def _count_and_band0(q, pixels, cand, proximity, diffuse, sbar, lit_state, min_w
 
 
 @njit(cache=True, nogil=True)
-def _gather(group, n, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight, prior,
-            selected, samples, count):  # pragma: no cover - numba
-    """Lane ``l < n`` gets pixel ``pixels[group[l]]``: each candidate's prior weight (0 unless
-    it sees the pixel in the wanted state), whether it is selected, and its sample (0 unless
-    selected); the lanes from ``n`` on have no samples."""
+def _gather(group, n, pixels, cand, basis, proximity, diffuse, sbar, lit_state, min_weight,
+            prior, selected, samples, lane_basis, count):  # pragma: no cover - numba
+    """Lane ``l < n`` gets pixel ``pixels[group[l]]``'s selected candidates, packed in
+    candidate order into rows ``0 .. count[l] - 1``: each one's prior weight, its sample and
+    its SH basis row; the rows after them (and the lanes from ``n`` on) are zero and not
+    selected. Returns the largest count, the rows the IRLS steps then loop over.
+
+    Packing changes no value: every sum of the IRLS runs over the selected candidates in the
+    same order as over all of them, and an unselected one only ever added an exact zero (its
+    prior weight is 0)."""
     channels = diffuse.shape[2]
     prior[:] = 0.0
     selected[:] = False
     samples[:] = 0.0
+    lane_basis[:] = 0.0
     count[:] = 0
+    rows = 0
     for lane in range(n):
         p = pixels[group[lane]]
+        s = 0
         for j in range(cand.shape[0]):
-            s = sbar[cand[j], p]
-            w = s if lit_state else 1.0 - s
+            w = sbar[cand[j], p] if lit_state else 1.0 - sbar[cand[j], p]
             if w > min_weight:
-                prior[j, lane] = w * proximity[j]
-                selected[j, lane] = True
+                prior[s, lane] = w * proximity[j]
+                selected[s, lane] = True
                 for c in range(channels):
-                    samples[j, c, lane] = diffuse[cand[j], p, c]
-                count[lane] += 1
+                    samples[s, c, lane] = diffuse[cand[j], p, c]
+                for u in range(4):
+                    lane_basis[s, u, lane] = basis[j, u]
+                s += 1
+        count[lane] = s
+        rows = max(rows, s)
+    return rows
 
 
 @njit(cache=True, nogil=True)
-def _normal_equations(basis, prior, robust_weight, samples, weight, part, a, b,
+def _normal_equations(rows, lane_basis, prior, robust_weight, samples, weight, part, a, b,
                       effective):  # pragma: no cover - numba
-    """Per lane ``a = Y^T W Y`` (its upper triangle) and ``b = Y^T W V``, ``W`` the prior
-    times the robust weights; ``effective`` counts the samples of positive weight."""
-    n_cand, channels, lanes = samples.shape
+    """Per lane ``a = Y^T W Y`` (its upper triangle) and ``b = Y^T W V`` over the first
+    ``rows`` packed samples, ``W`` the prior times the robust weights; ``effective`` counts
+    the samples of positive weight."""
+    channels, lanes = samples.shape[1], samples.shape[2]
     a[:] = 0.0
     b[:] = 0.0
     effective[:] = 0
-    for j in range(n_cand):
+    for j in range(rows):
         for lane in range(lanes):
             weight[lane] = prior[j, lane] * robust_weight[j, lane]
             effective[lane] += weight[lane] > 0.0
         for u in range(4):
             for lane in range(lanes):
-                part[lane] = basis[j, u] * weight[lane]
+                part[lane] = lane_basis[j, u, lane] * weight[lane]
             for v in range(u, 4):
                 for lane in range(lanes):
-                    a[u, v, lane] += part[lane] * basis[j, v]
+                    a[u, v, lane] += part[lane] * lane_basis[j, v, lane]
             for c in range(channels):
                 for lane in range(lanes):
                     b[u, c, lane] += part[lane] * samples[j, c, lane]
@@ -204,43 +221,46 @@ def _solve_lanes(a, b, factors, out, good):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _residuals(basis, luminance, coef, lum, coef_luminance, resid):  # pragma: no cover - numba
-    """``|lum . (v_j - Y_j coef)|`` of every candidate ``j`` and lane, into ``resid``, as
-    ``|lum . v_j - Y_j (lum . coef)|``: ``luminance`` (n, lanes) holds the samples' ``lum . v_j``
-    (fixed over the IRLS), ``coef_luminance`` (4, lanes) is scratch."""
-    n_cand, lanes = luminance.shape
+def _residuals(rows, lane_basis, luminance, coef, lum, coef_luminance,
+               resid):  # pragma: no cover - numba
+    """``|lum . (v_j - Y_j coef)|`` of the first ``rows`` packed samples ``j`` of every lane,
+    into ``resid``, as ``|lum . v_j - Y_j (lum . coef)|``: ``luminance`` (n, lanes) holds the
+    samples' ``lum . v_j`` (fixed over the IRLS), ``coef_luminance`` (4, lanes) is scratch."""
+    lanes = luminance.shape[1]
     channels = coef.shape[1]
     coef_luminance[:] = 0.0
     for u in range(4):
         for c in range(channels):
             for lane in range(lanes):
                 coef_luminance[u, lane] += lum[c] * coef[u, c, lane]
-    for j in range(n_cand):
-        y0, y1, y2, y3 = basis[j, 0], basis[j, 1], basis[j, 2], basis[j, 3]
+    for j in range(rows):
         for lane in range(lanes):
-            resid[j, lane] = abs(luminance[j, lane] - y0 * coef_luminance[0, lane]
-                                 - y1 * coef_luminance[1, lane] - y2 * coef_luminance[2, lane]
-                                 - y3 * coef_luminance[3, lane])
+            resid[j, lane] = abs(luminance[j, lane]
+                                 - lane_basis[j, 0, lane] * coef_luminance[0, lane]
+                                 - lane_basis[j, 1, lane] * coef_luminance[1, lane]
+                                 - lane_basis[j, 2, lane] * coef_luminance[2, lane]
+                                 - lane_basis[j, 3, lane] * coef_luminance[3, lane])
 
 
 @njit(cache=True, nogil=True)
-def _weighted_medians(x, weights, selected, total, below, out):  # pragma: no cover - numba
-    """Per lane the weighted median of the selected ``x``: the smallest ``x_i`` for which the
-    weight of the values up to it (ties in candidate order) reaches half the total. Counting
-    instead of sorting runs across the lanes."""
-    n, lanes = x.shape
+def _weighted_medians(rows, x, weights, selected, total, below,
+                      out):  # pragma: no cover - numba
+    """Per lane the weighted median of the selected ``x`` among the first ``rows``: the
+    smallest ``x_i`` for which the weight of the values up to it (ties in candidate order)
+    reaches half the total. Counting instead of sorting runs across the lanes."""
+    lanes = x.shape[1]
     total[:] = 0.0
-    for j in range(n):
+    for j in range(rows):
         for lane in range(lanes):
             total[lane] += weights[j, lane]
     out[:] = np.inf
-    for i in range(n):
+    for i in range(rows):
         for lane in range(lanes):
             below[lane] = weights[i, lane]
         for j in range(i):
             for lane in range(lanes):
                 below[lane] += weights[j, lane] if x[j, lane] <= x[i, lane] else 0.0
-        for j in range(i + 1, n):
+        for j in range(i + 1, rows):
             for lane in range(lanes):
                 below[lane] += weights[j, lane] if x[j, lane] < x[i, lane] else 0.0
         for lane in range(lanes):
@@ -249,14 +269,14 @@ def _weighted_medians(x, weights, selected, total, below, out):  # pragma: no co
 
 
 @njit(cache=True, nogil=True)
-def _robust_weights(resid, selected, sigma, tukey, huber_k, tukey_c, robust_weight,
+def _robust_weights(rows, resid, selected, sigma, tukey, huber_k, tukey_c, robust_weight,
                     change):  # pragma: no cover - numba
-    """Huber (or, with ``tukey``, Tukey biweight) weights of the residuals at the scale
-    ``sigma`` of each lane, into ``robust_weight``; ``change`` the largest move of a selected
-    sample's weight per lane."""
-    n_cand, lanes = resid.shape
+    """Huber (or, with ``tukey``, Tukey biweight) weights of the first ``rows`` residuals at
+    the scale ``sigma`` of each lane, into ``robust_weight``; ``change`` the largest move of a
+    selected sample's weight per lane."""
+    lanes = resid.shape[1]
     change[:] = 0.0
-    for j in range(n_cand):
+    for j in range(rows):
         for lane in range(lanes):
             r = resid[j, lane]
             if tukey:
@@ -286,7 +306,8 @@ def _scratch(n_cand, channels, lanes):  # pragma: no cover - numba
             np.zeros((channels, lanes)),                                    # top
             (np.zeros(lanes), np.zeros(lanes), np.zeros(lanes), np.zeros(lanes),
              np.zeros(lanes), np.zeros(lanes)),                             # per_lane
-            np.zeros(lanes, np.bool_), np.zeros(lanes, np.bool_))           # fitting, solved
+            np.zeros(lanes, np.bool_), np.zeros(lanes, np.bool_),           # fitting, solved
+            np.zeros((n_cand, 4, lanes)))                                   # lane_basis
 
 
 @njit(cache=True, nogil=True)
@@ -297,31 +318,34 @@ def _fit_group(group, n, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
     ``min_samples`` selected samples), side by side in lanes: the algorithm of
     :func:`_sh_fit_kernel` per lane. A lane that stops (its weights converged, its system
     singular, fewer than 4 samples of positive weight) keeps its last solution while the
-    others go on."""
+    others go on. Each lane's selected samples are packed (:func:`_gather`), so the steps
+    loop over the group's largest count of them, not over every candidate."""
     (prior, selected, samples, count, robust_weight, a, b, coef, trial, factors, good,
-     effective, resid, luminance, coef_luminance, top, per_lane, fitting, solved) = scratch
+     effective, resid, luminance, coef_luminance, top, per_lane, fitting, solved,
+     lane_basis) = scratch
     floor, weight, part, median, sigma, change = per_lane
     huber_k, tukey_c, slope_ridge, spread_limit, irls_tolerance = tuning
-    n_cand, channels, lanes = samples.shape
-    _gather(group, n, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight, prior,
-            selected, samples, count)
+    channels, lanes = samples.shape[1], samples.shape[2]
+    rows = _gather(group, n, pixels, cand, basis, proximity, diffuse, sbar, lit_state,
+                   min_weight, prior, selected, samples, lane_basis, count)
     top[:] = 0.0
     floor[:] = 0.0
-    for j in range(n_cand):
+    for j in range(rows):
         for lane in range(lanes):
             v = 0.0
             for c in range(channels):
                 top[c, lane] = max(top[c, lane], samples[j, c, lane])
                 v += lum[c] * samples[j, c, lane]
             luminance[j, lane] = v
-            floor[lane] += abs(v)     # unselected samples are 0
+            floor[lane] += abs(v)     # the rows after a lane's count are 0
     for lane in range(lanes):      # the robust scale's floor: exact data has MAD 0
         floor[lane] = 1e-3 * floor[lane] / max(count[lane], 1) + 1e-9
         fitting[lane] = lane < n
         solved[lane] = False
     robust_weight[:] = 1.0
     for it in range(iterations + 1):
-        _normal_equations(basis, prior, robust_weight, samples, weight, part, a, b, effective)
+        _normal_equations(rows, lane_basis, prior, robust_weight, samples, weight, part, a, b,
+                          effective)
         _slope_ridge(a, slope_ridge, spread_limit)
         _solve_lanes(a, b, factors, trial, good)
         going = False
@@ -337,12 +361,12 @@ def _fit_group(group, n, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
                 going = True
         if not going or it == iterations or robust == 2:
             break
-        _residuals(basis, luminance, coef, lum, coef_luminance, resid)
-        _weighted_medians(resid, prior, selected, weight, part, median)
+        _residuals(rows, lane_basis, luminance, coef, lum, coef_luminance, resid)
+        _weighted_medians(rows, resid, prior, selected, weight, part, median)
         for lane in range(lanes):
             sigma[lane] = max(1.4826 * median[lane], floor[lane])
         # Tukey after one Huber step (it needs a good start)
-        _robust_weights(resid, selected, sigma, robust == 1 and it > 0, huber_k, tukey_c,
+        _robust_weights(rows, resid, selected, sigma, robust == 1 and it > 0, huber_k, tukey_c,
                         robust_weight, change)
         for lane in range(lanes):
             if it > 0 and change[lane] < irls_tolerance:
@@ -361,22 +385,45 @@ def _fit_group(group, n, pixels, cand, basis, basis_k, proximity, diffuse, sbar,
 
 
 @njit(cache=True, nogil=True)
+def _by_count(found, counts, most):  # pragma: no cover - numba
+    """``found`` reordered by ``counts`` (0 .. ``most``), keeping the order of equal counts (a
+    counting sort). A lane's fit does not depend on the other lanes of its group, so the order
+    changes no value, only how many packed rows a group loops over."""
+    starts = np.zeros(most + 2, np.int64)
+    for i in range(found.shape[0]):
+        starts[counts[i] + 1] += 1
+    for c in range(most + 1):
+        starts[c + 1] += starts[c]
+    ordered = np.empty_like(found)
+    for i in range(found.shape[0]):
+        ordered[starts[counts[i]]] = found[i]
+        starts[counts[i]] += 1
+    return ordered
+
+
+@njit(cache=True, nogil=True)
 def _sh_fit_chunk(chunk, pixels, cand, basis, basis_k, proximity, diffuse, sbar, lit_state,
                   min_weight, min_samples, iterations, robust, lum, max_gain, tuning, values,
                   ok):  # pragma: no cover - numba
     """Pixels ``chunk * _CHUNK`` to ``(chunk + 1) * _CHUNK`` of :func:`_sh_fit_kernel`: the
-    band-0 and empty ones one by one, then the two-band fits in groups of ``_LANES``."""
+    band-0 and empty ones one by one, then the two-band fits in groups of ``_LANES``, the
+    pixels ordered by how many samples they select (:func:`_by_count`) so that a group's
+    lanes loop over about as many packed samples as each of them has."""
     start, stop = chunk * _CHUNK, min((chunk + 1) * _CHUNK, pixels.shape[0])
-    todo = np.empty(stop - start, np.int64)
+    found = np.empty(stop - start, np.int64)
+    counts = np.empty(stop - start, np.int64)
     weighted = np.empty(diffuse.shape[2])
     n_todo = 0
     for q in range(start, stop):
-        if _count_and_band0(q, pixels, cand, proximity, diffuse, sbar, lit_state, min_weight,
-                            min_samples, values, ok, weighted) >= min_samples:
-            todo[n_todo] = q
+        count = _count_and_band0(q, pixels, cand, proximity, diffuse, sbar, lit_state,
+                                 min_weight, min_samples, values, ok, weighted)
+        if count >= min_samples:
+            found[n_todo] = q
+            counts[n_todo] = count
             n_todo += 1
     if n_todo == 0:
         return
+    todo = _by_count(found[:n_todo], counts[:n_todo], cand.shape[0])
     scratch = _scratch(cand.shape[0], diffuse.shape[2], min(_LANES, n_todo))
     for g in range(0, n_todo, _LANES):
         _fit_group(todo[g:], min(_LANES, n_todo - g), pixels, cand, basis, basis_k, proximity,
