@@ -14,14 +14,14 @@ the compiler turns into SIMD instructions, with a lane that has stopped masked o
 pixels are grouped by how many they select, so a group's steps loop over about as many rows
 as its pixels have samples (11 of the 16 candidates on average in a frame of the analytic
 capture), not over all candidates; the sums run over the same samples in the same order, so
-packing changes no bit. The 4x4 systems, symmetric positive definite by construction, are factored
-``L D L^T`` without pivoting, each lane's factorisation straight-line code on scalars; the
-luminance residuals are ``lum . v - Y (lum . coef)`` with ``lum . v`` taken once per pixel;
-and the weighted median is found by counting rather than sorting. So the values agree with
-the per-pixel algorithm to about 1e-7 relative, not bit for bit. On the SH fits of a crop of
-the 1 MP analytic capture those two forms of the solve and of the residuals took 15 % less
-time than Gaussian elimination and residuals per channel (docs/decisions.md, "SH fit
-kernel").
+packing changes no bit. The 4x4 systems, symmetric positive definite by construction, are
+factored ``L D L^T`` without pivoting, each lane's factorisation straight-line code on
+scalars; the luminance residuals are ``lum . v - Y (lum . coef)`` with ``lum . v`` taken once
+per pixel; and the weighted median is found by counting rather than sorting. So the values
+agree with the per-pixel algorithm to about 1e-7 relative, not bit for bit. On the SH fits of
+a crop of the 1 MP analytic capture those two forms of the solve and of the residuals took
+15 % less time than Gaussian elimination and residuals per channel (docs/decisions.md, "SH
+fit kernel").
 """
 
 from __future__ import annotations
